@@ -1,0 +1,65 @@
+"""PerAct's keyframe heuristic, shared by the recorder, the replay check and anyone else who needs keyframes."""
+
+from __future__ import annotations
+
+import numpy as np
+
+STOP_VELOCITY = 0.1  # rad/s: every joint this close to zero counts as stopped
+STOP_COOLDOWN = 4  # frames after a stop before another stop may fire
+MERGE_POS_M = 0.02  # a keyframe this close to the previous one, with the same gripper state, adds nothing
+MERGE_ROT_RAD = np.deg2rad(5.0)
+
+
+def _quat_angle(q1: np.ndarray, q2: np.ndarray) -> float:
+    dot = abs(float(np.dot(q1 / np.linalg.norm(q1), q2 / np.linalg.norm(q2))))
+    return 2.0 * float(np.arccos(min(1.0, dot)))
+
+
+def find_keyframes(joint_vel: np.ndarray, gripper_open: np.ndarray, eef_pos: np.ndarray | None = None,
+                   eef_quat: np.ndarray | None = None) -> list[int]:
+    """Indices of keyframes in one demo.
+
+    joint_vel (T, J), gripper_open (T,) in {0, 1}; optional eef_pos (T, 3) and eef_quat (T, 4) merge the
+    bursts the rule fires while the arm rests at one pose.
+    Rule (PerAct): frame i > 0 is a keyframe if the gripper state changed at i, or i is the last frame, or the
+    arm stopped (all joint velocities near zero, gripper unchanged over i-2..i+1, not the second-to-last
+    frame, at least STOP_COOLDOWN frames since the last stop). If the last two are adjacent, the earlier goes.
+    """
+    joint_vel = np.asarray(joint_vel, dtype=float)
+    grip = np.asarray(gripper_open).reshape(-1).astype(int)
+    n = len(grip)
+    if joint_vel.ndim != 2 or joint_vel.shape[0] != n:
+        raise ValueError(f"joint_vel must be (T, J) with T={n}, got {joint_vel.shape}")
+    if n < 2:
+        raise ValueError(f"a demo needs at least 2 frames, got {n}")
+    keyframes: list[int] = []
+    cooldown = 0
+    for i in range(1, n):
+        changed = grip[i] != grip[i - 1]
+        window = grip[max(0, i - 2): min(n, i + 2)]
+        small = bool(np.all(np.abs(joint_vel[i]) < STOP_VELOCITY))
+        stopped = small and i < n - 2 and bool(np.all(window == grip[i])) and cooldown <= 0
+        cooldown = STOP_COOLDOWN if stopped else cooldown - 1
+        if changed or stopped or i == n - 1:
+            keyframes.append(i)
+    if len(keyframes) > 1 and keyframes[-1] - 1 == keyframes[-2]:
+        keyframes.pop(-2)
+    if eef_pos is None:
+        return keyframes
+    merged = [keyframes[0]]
+    for k in keyframes[1:]:
+        prev = merged[-1]
+        same_pose = np.linalg.norm(eef_pos[k] - eef_pos[prev]) < MERGE_POS_M and (
+            eef_quat is None or _quat_angle(eef_quat[k], eef_quat[prev]) < MERGE_ROT_RAD)
+        if not (same_pose and grip[k] == grip[prev]):
+            merged.append(k)
+    return merged
+
+
+def next_keyframe_index(num_frames: int, keyframes: list[int]) -> np.ndarray:
+    """For every frame, the first keyframe strictly after it (the last keyframe for frames at or past it)."""
+    if not keyframes:
+        raise ValueError("no keyframes")
+    kf = np.asarray(sorted(keyframes))
+    idx = np.searchsorted(kf, np.arange(num_frames), side="right")
+    return kf[np.minimum(idx, len(kf) - 1)]

@@ -1,0 +1,112 @@
+"""One place that spells every camera name, feature key, shape and unit.
+
+The world, the recorder, the dataset reader, the policy and the eval env all import this module, so a key is
+written once. Nothing here imports torch, robosuite or lerobot: the plugin's registration must stay cheap.
+"""
+
+from __future__ import annotations
+
+CAMERAS: tuple[str, ...] = ("front", "left_shoulder", "right_shoulder", "wrist")
+IMAGE_HEIGHT = 128
+IMAGE_WIDTH = 128
+FPS = 20  # robosuite control frequency; one dataset frame per control step
+
+# Depth beyond this many metres is treated as "no return" (sky, far wall): never voxelized.
+MAX_DEPTH_M = 3.0
+
+# PerAct's workspace: a 1.0 m cube, 100^3 voxels of 1 cm, around the cabinet and the gripper's reach.
+# (x_min, y_min, z_min, x_max, y_max, z_max) in world metres; the table top is at z = 0.8.
+WORKSPACE_BOUNDS: tuple[float, float, float, float, float, float] = (-0.35, -0.5, 0.75, 0.65, 0.5, 1.75)
+
+# The six test conditions of the paper's Table I; the first is the training appearance.
+CONDITIONS: tuple[str, ...] = (
+    "open_drawer",
+    "random_color_frames",
+    "random_color_full_body",
+    "random_texture_frame",
+    "small_body",
+    "square_handles",
+)
+DRAWERS: tuple[str, ...] = ("top", "middle", "bottom")
+
+
+def instruction(drawer: str) -> str:
+    """RLBench open_drawer's instruction for a drawer name."""
+    if drawer not in DRAWERS:
+        raise ValueError(f"unknown drawer {drawer!r}; expected one of {DRAWERS}")
+    return f"open the {drawer} drawer"
+
+
+# ---- feature keys (LeRobot naming) ----
+def rgb_key(cam: str) -> str:
+    return f"observation.images.{cam}"
+
+
+def depth_key(cam: str) -> str:
+    return f"observation.images.{cam}_depth"
+
+
+def intrinsics_key(cam: str) -> str:
+    return f"observation.{cam}_intrinsics"
+
+
+def extrinsics_key(cam: str) -> str:
+    return f"observation.{cam}_extrinsics"
+
+
+STATE_KEY = "observation.state"
+ACTION_KEY = "action"
+IS_KEYFRAME_KEY = "keyframe.is_keyframe"
+NEXT_KEYFRAME_KEY = "keyframe.next_index"
+CONTROLLER_KEY = "controller.command"
+
+# observation.state layout (11 floats)
+STATE_NAMES: tuple[str, ...] = (
+    "eef_x", "eef_y", "eef_z",
+    "eef_qx", "eef_qy", "eef_qz", "eef_qw",  # grip site orientation, xyzw
+    "gripper_open",  # 1 open, 0 closed (the last commanded state)
+    "finger_left", "finger_right",  # robot0_gripper_qpos, metres
+    "time",  # episode progress scaled to [-1, 1] as PerAct's proprio
+)
+STATE_DIM = len(STATE_NAMES)
+STATE_SLICES = {"eef_pos": slice(0, 3), "eef_quat": slice(3, 7), "gripper_open": slice(7, 8),
+                "fingers": slice(8, 10), "time": slice(10, 11)}
+
+# The keyframe action: absolute world-frame grip-site pose of the next keyframe.
+ACTION_NAMES: tuple[str, ...] = ("x", "y", "z", "qx", "qy", "qz", "qw", "gripper_open", "ignore_collision")
+ACTION_DIM = len(ACTION_NAMES)
+CONTROLLER_NAMES: tuple[str, ...] = ("dx", "dy", "dz", "dax", "day", "daz", "gripper")  # robosuite OSC delta
+
+# Episodes the policy is run for at most, in keyframes (an expert demo has 5).
+MAX_KEYFRAMES = 10
+
+
+def env_obs_key(feature_key: str) -> str:
+    """The top-level key the eval env uses so that LeRobot's preprocess_observation yields `feature_key`.
+
+    preprocess_observation maps an unknown top-level array key K to `observation.K`; RGB goes through `pixels`.
+    """
+    prefix = "observation."
+    if not feature_key.startswith(prefix):
+        raise ValueError(f"{feature_key!r} is not an observation key")
+    return feature_key[len(prefix):]
+
+
+def dataset_features(use_videos: bool = False) -> dict[str, dict]:
+    """LeRobotDataset v3 feature spec for recorded demos (shapes as LeRobot expects: images HWC)."""
+    rgb_dtype = "video" if use_videos else "image"
+    feats: dict[str, dict] = {}
+    for cam in CAMERAS:
+        feats[rgb_key(cam)] = {"dtype": rgb_dtype, "shape": (IMAGE_HEIGHT, IMAGE_WIDTH, 3),
+                               "names": ["height", "width", "channels"]}
+        # depth as lossless float32 images (metres): exact, and cheaper to decode than 12-bit HEVC
+        feats[depth_key(cam)] = {"dtype": "image", "shape": (IMAGE_HEIGHT, IMAGE_WIDTH, 1),
+                                 "names": ["height", "width", "channels"], "info": {"is_depth_map": True}}
+        feats[intrinsics_key(cam)] = {"dtype": "float32", "shape": (9,), "names": [f"K{i}{j}" for i in range(3) for j in range(3)]}
+        feats[extrinsics_key(cam)] = {"dtype": "float32", "shape": (16,), "names": [f"T{i}{j}" for i in range(4) for j in range(4)]}
+    feats[STATE_KEY] = {"dtype": "float32", "shape": (STATE_DIM,), "names": list(STATE_NAMES)}
+    feats[ACTION_KEY] = {"dtype": "float32", "shape": (ACTION_DIM,), "names": list(ACTION_NAMES)}
+    feats[IS_KEYFRAME_KEY] = {"dtype": "int64", "shape": (1,), "names": None}
+    feats[NEXT_KEYFRAME_KEY] = {"dtype": "int64", "shape": (1,), "names": None}
+    feats[CONTROLLER_KEY] = {"dtype": "float32", "shape": (len(CONTROLLER_NAMES),), "names": list(CONTROLLER_NAMES)}
+    return feats

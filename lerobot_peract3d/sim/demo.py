@@ -1,0 +1,84 @@
+"""One expert demonstration, step by step, with its keyframes and keyframe actions.
+
+The recorder writes these to a dataset; the expert check replays their keyframes. Frame t is the state in which
+command t was chosen (LeRobot's convention), rendered only if cameras are asked for.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from lerobot_peract3d.keyframes import find_keyframes, next_keyframe_index
+from lerobot_peract3d.schema import ACTION_DIM, MAX_KEYFRAMES, STATE_SLICES
+from lerobot_peract3d.sim.cameras import CameraFrame
+from lerobot_peract3d.sim.expert import run_expert
+from lerobot_peract3d.sim.motion import GRIPPER_OPEN
+from lerobot_peract3d.sim.world import CabinetWorld, EpisodeSpec
+
+
+@dataclass
+class Demo:
+    episode: EpisodeSpec
+    success: bool
+    states: np.ndarray  # (T, 11) observation.state, time filled in from the keyframes
+    commands: np.ndarray  # (T, 7) the OSC command sent at each frame
+    joint_vel: np.ndarray  # (T, 7)
+    gripper_open: np.ndarray  # (T,) 1 if the command at t opens the gripper
+    contact: np.ndarray  # (T,) robot touching the cabinet
+    frames: list[dict[str, CameraFrame]] = field(default_factory=list)  # (T) per camera, if rendered
+    keyframes: list[int] = field(default_factory=list)
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.states)
+
+    def keyframe_action(self, k: int) -> np.ndarray:
+        """9-D action of keyframe index k (into self.keyframes): its grip pose, gripper, ignore-collision."""
+        kf = self.keyframes
+        t = kf[k]
+        start = kf[k - 1] + 1 if k > 0 else 0
+        ignore_collision = float(self.contact[start: t + 1].any())
+        pos = self.states[t, STATE_SLICES["eef_pos"]]
+        quat = self.states[t, STATE_SLICES["eef_quat"]]
+        action = np.concatenate([pos, quat, [self.gripper_open[t], ignore_collision]]).astype(np.float32)
+        assert action.shape == (ACTION_DIM,)
+        return action
+
+    def keyframe_actions(self) -> np.ndarray:
+        return np.stack([self.keyframe_action(k) for k in range(len(self.keyframes))])
+
+    def frame_actions(self) -> np.ndarray:
+        """(T, 9): every frame's target is the next keyframe after it (PerAct's demo augmentation)."""
+        nxt = next_keyframe_index(self.num_frames, self.keyframes)
+        by_frame = {t: a for t, a in zip(self.keyframes, self.keyframe_actions())}
+        return np.stack([by_frame[int(t)] for t in nxt])
+
+
+def record_demo(world: CabinetWorld, episode: EpisodeSpec, render: bool = True) -> Demo:
+    """Reset to `episode`, run the expert, and keep every control step."""
+    world.reset_episode(episode)
+    states, commands, joint_vel, grip, contact, frames = [], [], [], [], [], []
+    last_open = [1.0]
+
+    def on_step(command: np.ndarray) -> None:
+        states.append(world.state_vector(last_open[0], 0))
+        commands.append(command.astype(np.float32))
+        joint_vel.append(world.joint_velocities())
+        is_open = 1.0 if command[-1] == GRIPPER_OPEN else 0.0
+        grip.append(is_open)
+        last_open[0] = is_open
+        contact.append(world.robot_touches_cabinet())
+        if render:
+            frames.append(world.render_frames())
+
+    success = run_expert(world, on_step)
+    demo = Demo(episode=episode, success=success, states=np.stack(states), commands=np.stack(commands),
+                joint_vel=np.stack(joint_vel), gripper_open=np.asarray(grip), contact=np.asarray(contact),
+                frames=frames)
+    demo.keyframes = find_keyframes(demo.joint_vel, demo.gripper_open, demo.states[:, :3], demo.states[:, 3:7])
+    # PerAct's time input: 1 - 2 k / K with k the keyframes reached so far (the same count the eval env uses)
+    reached = np.searchsorted(np.asarray(demo.keyframes), np.arange(demo.num_frames), side="right")
+    demo.states[:, STATE_SLICES["time"]] = (1.0 - 2.0 * np.minimum(reached, MAX_KEYFRAMES) / MAX_KEYFRAMES)[:, None]
+    return demo

@@ -1,0 +1,72 @@
+"""`--env.type=robosuite_drawer`: LeRobot's config for the keyframe env, and its gym ids.
+
+Import-cheap on purpose (no robosuite): the gym entry point is a string, resolved only when an env is made.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import gymnasium as gym
+from lerobot.configs import FeatureType, PolicyFeature
+from lerobot.envs.configs import EnvConfig
+
+from lerobot_peract3d import schema
+
+GYM_NAMESPACE = "gym_robosuite_drawer"
+ENTRY_POINT = "lerobot_peract3d.sim.keyframe_env:DrawerKeyframeEnv"
+
+
+def _register_gym_ids() -> None:
+    for condition in schema.CONDITIONS:
+        gym_id = f"{GYM_NAMESPACE}/{condition}"
+        if gym_id not in gym.registry:
+            gym.register(id=gym_id, entry_point=ENTRY_POINT, kwargs={"condition": condition})
+
+
+def _features() -> dict[str, PolicyFeature]:
+    h, w = schema.IMAGE_HEIGHT, schema.IMAGE_WIDTH
+    feats = {schema.ACTION_KEY: PolicyFeature(type=FeatureType.ACTION, shape=(schema.ACTION_DIM,)),
+             "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(schema.STATE_DIM,))}
+    for cam in schema.CAMERAS:
+        feats[f"pixels/{cam}"] = PolicyFeature(type=FeatureType.VISUAL, shape=(h, w, 3))
+        feats[schema.env_obs_key(schema.depth_key(cam))] = PolicyFeature(type=FeatureType.VISUAL, shape=(h, w, 1))
+        feats[schema.env_obs_key(schema.intrinsics_key(cam))] = PolicyFeature(type=FeatureType.STATE, shape=(9,))
+        feats[schema.env_obs_key(schema.extrinsics_key(cam))] = PolicyFeature(type=FeatureType.STATE, shape=(16,))
+    return feats
+
+
+def _features_map() -> dict[str, str]:
+    fmap = {schema.ACTION_KEY: schema.ACTION_KEY, "agent_pos": schema.STATE_KEY}
+    for cam in schema.CAMERAS:
+        fmap[f"pixels/{cam}"] = schema.rgb_key(cam)
+        for key in (schema.depth_key(cam), schema.intrinsics_key(cam), schema.extrinsics_key(cam)):
+            fmap[schema.env_obs_key(key)] = key
+    return fmap
+
+
+@EnvConfig.register_subclass("robosuite_drawer")
+@dataclass
+class RobosuiteDrawerEnv(EnvConfig):
+    """`task` is the test condition (schema.CONDITIONS); the drawer is drawn per episode unless given."""
+
+    task: str | None = "open_drawer"
+    fps: int = 2  # keyframes per second of video, not the control rate
+    drawer: str = "random"
+    episode_length: int = schema.MAX_KEYFRAMES  # in keyframes
+    features: dict[str, PolicyFeature] = field(default_factory=_features)
+    features_map: dict[str, str] = field(default_factory=_features_map)
+
+    def __post_init__(self):
+        if self.task not in schema.CONDITIONS:
+            raise ValueError(f"--env.task={self.task!r} is not a condition; expected one of {schema.CONDITIONS}")
+        if self.drawer != "random" and self.drawer not in schema.DRAWERS:
+            raise ValueError(f"--env.drawer={self.drawer!r}; expected 'random' or one of {schema.DRAWERS}")
+
+    @property
+    def gym_kwargs(self) -> dict:
+        return {"drawer": self.drawer, "max_keyframes": self.episode_length,
+                "max_episode_steps": self.episode_length}
+
+
+_register_gym_ids()

@@ -1,0 +1,172 @@
+"""The cabinet world: a Panda on a table before a three-drawer cabinet, as a robosuite manipulation env.
+
+Per-control-step OSC deltas drive it (the expert and the recorder); `keyframe_env` wraps it for the policy.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from robosuite.controllers import load_composite_controller_config
+from robosuite.environments.manipulation.manipulation_env import ManipulationEnv
+from robosuite.models.arenas import TableArena
+from robosuite.models.objects import MujocoXMLObject
+from robosuite.models.tasks import ManipulationTask
+
+from lerobot_peract3d.schema import CAMERAS, CONDITIONS, DRAWERS, IMAGE_HEIGHT, IMAGE_WIDTH, MAX_KEYFRAMES, STATE_DIM
+from lerobot_peract3d.sim.cabinet import CabinetSpec, spec_for, write_cabinet_xml
+from lerobot_peract3d.sim.cameras import CameraFrame, add_static_cameras, render_cameras
+
+SUCCESS_OPENING_M = 0.15  # a drawer counts as open once its slide joint is past 15 cm
+TABLE_TOP_Z = 0.8
+# Cabinet placement, drawn per episode: centre (x, y) ranges and yaw about world -x (facing the robot).
+CABINET_X_RANGE = (0.28, 0.36)
+CABINET_Y_RANGE = (-0.10, 0.10)
+CABINET_YAW_RANGE_DEG = (-45.0, 45.0)
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    """What one episode is: drawn from a seed and a condition, so a seed names an episode exactly."""
+
+    seed: int
+    condition: str
+    drawer: str
+    cabinet: CabinetSpec
+    cabinet_xy: tuple[float, float]
+    cabinet_yaw: float  # radians, world frame; 0 means the drawers face world -x (the robot)
+
+
+def draw_episode(seed: int, condition: str = "open_drawer", drawer: str = "random") -> EpisodeSpec:
+    """Draw an episode's cabinet pose, appearance and (if `drawer == "random"`) its target drawer."""
+    if condition not in CONDITIONS:
+        raise ValueError(f"unknown condition {condition!r}; expected one of {CONDITIONS}")
+    if drawer != "random" and drawer not in DRAWERS:
+        raise ValueError(f"unknown drawer {drawer!r}; expected one of {DRAWERS} or 'random'")
+    rng = np.random.default_rng([seed, 7103])
+    xy = (float(rng.uniform(*CABINET_X_RANGE)), float(rng.uniform(*CABINET_Y_RANGE)))
+    yaw = float(np.deg2rad(rng.uniform(*CABINET_YAW_RANGE_DEG)))
+    picked = DRAWERS[int(rng.integers(len(DRAWERS)))]
+    return EpisodeSpec(seed=seed, condition=condition, drawer=picked if drawer == "random" else drawer,
+                       cabinet=spec_for(condition, rng), cabinet_xy=xy, cabinet_yaw=yaw)
+
+
+class CabinetWorld(ManipulationEnv):
+    """robosuite env of the drawer task. Call `reset_episode(spec)`; cameras render only when asked."""
+
+    def __init__(self, episode: EpisodeSpec | None = None, image_size: tuple[int, int] = (IMAGE_HEIGHT, IMAGE_WIDTH),
+                 fast_render: bool = True, control_freq: int = 20):
+        self.episode = episode or draw_episode(0)
+        self.image_size = image_size
+        self.fast_render = fast_render
+        self._cabinet_xml_path: str | None = None
+        super().__init__(
+            robots="Panda",
+            controller_configs=load_composite_controller_config(controller="BASIC", robot="Panda"),
+            initialization_noise=None,
+            use_camera_obs=False,  # we render ourselves, only when a frame is needed
+            has_renderer=False,
+            has_offscreen_renderer=True,
+            control_freq=control_freq,
+            horizon=10_000,
+            ignore_done=True,
+            hard_reset=True,
+            lite_physics=True,
+            renderer="mujoco",
+        )
+
+    # ---- robosuite hooks ----
+    def _load_model(self):
+        super()._load_model()
+        robot = self.robots[0]
+        table_size = (0.8, 1.2, 0.05)
+        robot.robot_model.set_base_xpos(robot.robot_model.base_xpos_offset["table"](table_size[0]))
+        arena = TableArena(table_full_size=table_size, table_offset=(0.0, 0.0, TABLE_TOP_Z))
+        arena.set_origin([0, 0, 0])
+        add_static_cameras(arena)
+        self._cabinet_xml_path = write_cabinet_xml(self.episode.cabinet)
+        self.cabinet = MujocoXMLObject(self._cabinet_xml_path, name="cabinet", joints=None, obj_type="all",
+                                       duplicate_collision_geoms=True)
+        self.model = ManipulationTask(mujoco_arena=arena, mujoco_robots=[robot.robot_model],
+                                      mujoco_objects=[self.cabinet])
+
+    def _initialize_sim(self, xml_string=None):
+        super()._initialize_sim(xml_string)
+        if self.fast_render:  # no multisampling: set before the offscreen context is made
+            self.sim.model._model.vis.quality.offsamples = 0
+
+    def _setup_references(self):
+        super()._setup_references()
+        p = self.cabinet.naming_prefix
+        self.cabinet_body_id = self.sim.model.body_name2id(self.cabinet.root_body)
+        self.slide_qpos_addr = {d: self.sim.model.get_joint_qpos_addr(f"{p}{d}_slide") for d in DRAWERS}
+        self.handle_site_id = {d: self.sim.model.site_name2id(f"{p}{d}_handle") for d in DRAWERS}
+        self.grip_site_id = self.robots[0].eef_site_id["right"]
+
+    def _reset_internal(self):
+        super()._reset_internal()
+        x, y = self.episode.cabinet_xy
+        self.sim.model.body_pos[self.cabinet_body_id] = np.array([x, y, TABLE_TOP_Z])
+        yaw = np.pi + self.episode.cabinet_yaw
+        self.sim.model.body_quat[self.cabinet_body_id] = np.array([np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)])
+        if self.fast_render:
+            import mujoco
+
+            self.sim._render_context_offscreen.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+        self.sim.forward()
+
+    def _check_success(self):
+        return self.drawer_opening(self.episode.drawer) > SUCCESS_OPENING_M
+
+    def reward(self, action=None):
+        return float(self._check_success())
+
+    # ---- our API ----
+    def reset_episode(self, episode: EpisodeSpec) -> dict:
+        self.episode = episode
+        return self.reset()
+
+    def close(self):
+        super().close()
+
+    def drawer_opening(self, drawer: str) -> float:
+        return float(self.sim.data.qpos[self.slide_qpos_addr[drawer]])
+
+    def handle_pos(self, drawer: str) -> np.ndarray:
+        return np.array(self.sim.data.site_xpos[self.handle_site_id[drawer]])
+
+    def drawer_out_axis(self) -> np.ndarray:
+        """Unit world vector along which the drawers open."""
+        return np.array(self.sim.data.body_xmat[self.cabinet_body_id]).reshape(3, 3)[:, 0]
+
+    def grip_pose(self) -> tuple[np.ndarray, Rotation]:
+        """Grip site position and orientation (the site the OSC controller tracks)."""
+        pos = np.array(self.sim.data.site_xpos[self.grip_site_id])
+        return pos, Rotation.from_matrix(np.array(self.sim.data.site_xmat[self.grip_site_id]).reshape(3, 3))
+
+    def finger_qpos(self) -> np.ndarray:
+        robot = self.robots[0]
+        return np.array(self.sim.data.qpos[robot._ref_gripper_joint_pos_indexes["right"]])
+
+    def joint_velocities(self) -> np.ndarray:
+        return np.array(self.sim.data.qvel[self.robots[0]._ref_joint_vel_indexes])
+
+    def robot_touches_cabinet(self) -> bool:
+        robot = self.robots[0]
+        return bool(self.check_contact(robot.robot_model, self.cabinet)
+                    or self.check_contact(robot.gripper["right"], self.cabinet))
+
+    def state_vector(self, gripper_open: float, keyframe_step: int) -> np.ndarray:
+        """observation.state (schema.STATE_NAMES): grip pose, gripper state, fingers, PerAct's time."""
+        pos, rot = self.grip_pose()
+        time = 1.0 - 2.0 * min(keyframe_step, MAX_KEYFRAMES) / MAX_KEYFRAMES
+        state = np.concatenate([pos, rot.as_quat(), [gripper_open], self.finger_qpos(), [time]])
+        assert state.shape == (STATE_DIM,)
+        return state.astype(np.float32)
+
+    def render_frames(self, cameras=CAMERAS) -> dict[str, CameraFrame]:
+        h, w = self.image_size
+        return render_cameras(self.sim, h, w, cameras)
