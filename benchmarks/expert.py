@@ -10,6 +10,7 @@ Replay resets the same episode and sends only the demo's keyframe actions throug
 from __future__ import annotations
 
 import argparse
+import json
 import time
 
 import numpy as np
@@ -47,6 +48,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--conditions", nargs="+", default=list(CONDITIONS))
+    ap.add_argument("--log", default=None, help="append one JSON line per episode here as results come in")
     args = ap.parse_args()
     world = CabinetWorld(draw_episode(0))
     bare, with_cams = step_times(world)
@@ -60,6 +62,11 @@ def main() -> None:
         keyframe_counts.append(len(demo.keyframes))
         ok_replay = replay(world, demo) if demo.success else False
         results.setdefault((cond, drawer), []).append((demo.success, ok_replay))
+        if args.log:
+            with open(args.log, "a") as f:
+                f.write(json.dumps({"condition": cond, "drawer": drawer, "seed": seed, "expert": demo.success,
+                                    "replay": ok_replay, "keyframes": len(demo.keyframes),
+                                    "seconds": round(episode_s[-1], 2)}) + "\n")
     world.close()
     print(f"\n| condition | drawer | expert success | keyframe replay success |\n|---|---|---|---|")
     for (cond, drawer), r in results.items():

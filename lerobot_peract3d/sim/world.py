@@ -54,6 +54,13 @@ def draw_episode(seed: int, condition: str = "open_drawer", drawer: str = "rando
                        cabinet=spec_for(condition, rng), cabinet_xy=xy, cabinet_yaw=yaw)
 
 
+def _panda_osc_config() -> dict:
+    """robosuite's BASIC composite controller (OSC_POSE, delta inputs) with only the parts a Panda has."""
+    cfg = load_composite_controller_config(controller="BASIC", robot="Panda")
+    cfg["body_parts"] = {"right": cfg["body_parts"]["right"]}
+    return cfg
+
+
 class CabinetWorld(ManipulationEnv):
     """robosuite env of the drawer task. Call `reset_episode(spec)`; cameras render only when asked."""
 
@@ -65,7 +72,7 @@ class CabinetWorld(ManipulationEnv):
         self._cabinet_xml_path: str | None = None
         super().__init__(
             robots="Panda",
-            controller_configs=load_composite_controller_config(controller="BASIC", robot="Panda"),
+            controller_configs=_panda_osc_config(),
             initialization_noise=None,
             use_camera_obs=False,  # we render ourselves, only when a frame is needed
             has_renderer=False,

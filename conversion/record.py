@@ -1,0 +1,250 @@
+"""Record scripted drawer-opening demos into a LeRobotDataset v3 (RGB, metric depth, calibration, keyframes).
+
+    python -m conversion.record --repo-id local/open_drawer --root data/open_drawer --episodes 10 \\
+        --condition open_drawer --drawer random --seed 0
+
+Only successful demos are saved; failed attempts are counted and reported. Each episode is simulated in memory
+and then written in one short step (create/resume, add_frame, save_episode, finalize), so an interrupt or a kill
+while an episode is being simulated never touches the dataset: every finished episode stays loadable, and
+`--resume` continues from the next seed. SIGINT during the short write is deferred until the write is done.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from lerobot_peract3d import schema
+
+METADATA_FILE = "meta/peract3d.json"  # our schema's name, version, workspace bounds, condition names
+SCHEMA_NAME = "peract3d-drawer"
+SCHEMA_VERSION = 1
+MAX_ATTEMPTS_PER_EPISODE = 5
+
+
+class RecordError(ValueError):
+    """Bad arguments or an incompatible dataset: the message says which."""
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(prog="python -m conversion.record", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--repo-id", required=True, help="dataset id, e.g. local/open_drawer or user/name for the Hub")
+    ap.add_argument("--root", required=True, type=Path, help="dataset folder (must not exist unless --resume)")
+    ap.add_argument("--episodes", type=int, default=10, help="successful demos to add")
+    ap.add_argument("--condition", default="open_drawer", help=f"one of {', '.join(schema.CONDITIONS)}")
+    ap.add_argument("--drawer", default="random", help="top, middle, bottom, or random (drawn per seed)")
+    ap.add_argument("--seed", type=int, default=0, help="first episode seed (each attempt uses the next one)")
+    ap.add_argument("--resume", action="store_true", help="append to the dataset at --root")
+    ap.add_argument("--video", action="store_true", help="store RGB as video (depth stays lossless float32 images)")
+    ap.add_argument("--push-to-hub", action="store_true", help="push with LeRobot's push_to_hub when done")
+    ap.add_argument("--private", action="store_true", help="with --push-to-hub: make the Hub repo private")
+    return ap.parse_args(argv)
+
+
+def check_args(args: argparse.Namespace) -> None:
+    from lerobot_peract3d.sim.keyframe_env import EVAL_SEED_OFFSET
+
+    if args.condition not in schema.CONDITIONS:
+        raise RecordError(f"--condition {args.condition!r} is unknown; expected one of {schema.CONDITIONS}")
+    if args.drawer != "random" and args.drawer not in schema.DRAWERS:
+        raise RecordError(f"--drawer {args.drawer!r} is unknown; expected 'random' or one of {schema.DRAWERS}")
+    if args.episodes < 1:
+        raise RecordError(f"--episodes must be at least 1, got {args.episodes}")
+    if not 0 <= args.seed < EVAL_SEED_OFFSET:
+        raise RecordError(f"--seed must be in [0, {EVAL_SEED_OFFSET}): seeds from {EVAL_SEED_OFFSET} on are evaluation's")
+    root: Path = args.root
+    if root.exists() and not root.is_dir():
+        raise RecordError(f"--root {root} is a file, not a dataset folder")
+    if args.resume:
+        if not (root / "meta" / "info.json").is_file():
+            raise RecordError(f"--resume: no LeRobot dataset at {root} (meta/info.json is missing)")
+        check_schema(root)
+    elif root.exists():
+        raise RecordError(f"--root {root} already exists; pass --resume to append to it (nothing was overwritten)")
+
+
+def check_schema(root: Path) -> None:
+    """Refuse to append to a dataset of another schema (or a foreign LeRobot dataset)."""
+    meta_path = root / METADATA_FILE
+    if not meta_path.is_file():
+        raise RecordError(f"--resume: {root} is not a peract3d dataset ({METADATA_FILE} is missing)")
+    meta = json.loads(meta_path.read_text())
+    if meta.get("schema") != SCHEMA_NAME or meta.get("version") != SCHEMA_VERSION:
+        raise RecordError(f"--resume: {root} has schema {meta.get('schema')!r} v{meta.get('version')}, "
+                          f"this recorder writes {SCHEMA_NAME!r} v{SCHEMA_VERSION}")
+    info = json.loads((root / "meta" / "info.json").read_text())
+    expected = schema.dataset_features(use_videos=meta.get("rgb_video", False))
+    missing = sorted(set(expected) - set(info.get("features", {})))
+    if missing:
+        raise RecordError(f"--resume: {root} lacks features {missing}")
+    for key, ft in expected.items():
+        if list(info["features"][key]["shape"]) != list(ft["shape"]):
+            raise RecordError(f"--resume: feature {key!r} has shape {info['features'][key]['shape']} in {root}, "
+                              f"expected {list(ft['shape'])}")
+
+
+def dataset_features(use_videos: bool) -> dict:
+    """The schema's features plus the per-frame episode labels (condition, drawer, seed)."""
+    feats = schema.dataset_features(use_videos)
+    for key in EPISODE_LABELS:
+        feats[key] = {"dtype": "int64", "shape": (1,), "names": None}
+    return feats
+
+
+EPISODE_LABELS = ("episode.seed", "episode.condition", "episode.drawer")  # condition/drawer as schema indices
+
+
+def write_metadata(root: Path, use_videos: bool) -> None:
+    meta = {"schema": SCHEMA_NAME, "version": SCHEMA_VERSION, "workspace_bounds": list(schema.WORKSPACE_BOUNDS),
+            "cameras": list(schema.CAMERAS), "conditions": list(schema.CONDITIONS), "drawers": list(schema.DRAWERS),
+            "rgb_video": use_videos, "depth_unit": "m", "extrinsics": "camera-to-world, OpenCV axes, row-major 4x4",
+            "intrinsics": "row-major 3x3, pixel (u, v) = (column, row)"}
+    tmp = root / (METADATA_FILE + ".tmp")
+    tmp.write_text(json.dumps(meta, indent=2))
+    tmp.replace(root / METADATA_FILE)
+
+
+def recorded_seeds(root: Path) -> list[int]:
+    """Seeds of the episodes already in a dataset (read from its parquet data, no LeRobot needed)."""
+    import pyarrow.parquet as pq
+
+    seeds: set[int] = set()
+    for f in sorted((root / "data").glob("chunk-*/file-*.parquet")):
+        col = pq.read_table(f, columns=["episode.seed"]).column("episode.seed").to_pylist()
+        seeds.update(int(np.asarray(v).reshape(-1)[0]) for v in col)
+    return sorted(seeds)
+
+
+def demo_frames(demo) -> list[dict]:
+    """The dataset rows of one demo (numpy, exact dtypes and shapes of the schema)."""
+    actions = demo.frame_actions()
+    is_kf = np.zeros(demo.num_frames, np.int64)
+    is_kf[demo.keyframes] = 1
+    from lerobot_peract3d.keyframes import next_keyframe_index
+
+    nxt = next_keyframe_index(demo.num_frames, demo.keyframes)
+    labels = {"episode.seed": demo.episode.seed, "episode.condition": schema.CONDITIONS.index(demo.episode.condition),
+              "episode.drawer": schema.DRAWERS.index(demo.episode.drawer)}
+    rows = []
+    for t in range(demo.num_frames):
+        row = {schema.STATE_KEY: demo.states[t], schema.ACTION_KEY: actions[t],
+               schema.IS_KEYFRAME_KEY: np.array([is_kf[t]], np.int64),
+               schema.NEXT_KEYFRAME_KEY: np.array([nxt[t]], np.int64),
+               schema.CONTROLLER_KEY: demo.commands[t].astype(np.float32),
+               "task": schema.instruction(demo.episode.drawer)}
+        for key, value in labels.items():
+            row[key] = np.array([value], np.int64)
+        for cam, f in demo.frames[t].items():
+            row[schema.rgb_key(cam)] = f.rgb
+            row[schema.depth_key(cam)] = f.depth
+            row[schema.intrinsics_key(cam)] = f.intrinsics.reshape(9)
+            row[schema.extrinsics_key(cam)] = f.extrinsics.reshape(16)
+        rows.append(row)
+    return rows
+
+
+@contextmanager
+def sigint_deferred():
+    """Hold SIGINT while an episode is written, then deliver it."""
+    pending = []
+    previous = signal.signal(signal.SIGINT, lambda *_: pending.append(True))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        if pending:
+            raise KeyboardInterrupt
+
+
+def write_episode(args: argparse.Namespace, demo, first: bool) -> None:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    rows = demo_frames(demo)
+    with sigint_deferred():
+        if first:
+            ds = LeRobotDataset.create(args.repo_id, fps=schema.FPS, features=dataset_features(args.video),
+                                       root=args.root, robot_type="panda", use_videos=args.video,
+                                       image_writer_threads=4)
+            write_metadata(args.root, args.video)
+        else:
+            ds = LeRobotDataset.resume(args.repo_id, root=args.root, image_writer_threads=4)
+        for row in rows:
+            ds.add_frame(row)
+        ds.save_episode()
+        ds.finalize()
+
+
+def record(args: argparse.Namespace) -> dict:
+    from lerobot_peract3d.sim.demo import record_demo
+    from lerobot_peract3d.sim.world import CabinetWorld, draw_episode
+
+    check_args(args)
+    start = time.perf_counter()
+    done_seeds = recorded_seeds(args.root) if args.resume else []
+    seed = max([args.seed - 1, *done_seeds]) + 1
+    first = not args.resume
+    world = CabinetWorld(draw_episode(seed, args.condition, args.drawer))
+    recorded = attempts = failed = frames = 0
+    bar = tqdm(total=args.episodes, desc="episodes", unit="ep")
+    try:
+        while recorded < args.episodes:
+            if attempts >= args.episodes * MAX_ATTEMPTS_PER_EPISODE:
+                raise RuntimeError(f"the expert failed {failed} of {attempts} attempts; giving up")
+            demo = record_demo(world, draw_episode(seed, args.condition, args.drawer), render=True)
+            attempts += 1
+            seed += 1
+            if not demo.success:
+                failed += 1
+                bar.set_postfix(failed=failed)
+                continue
+            write_episode(args, demo, first)
+            first = False
+            recorded += 1
+            frames += demo.num_frames
+            bar.update(1)
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: {recorded} finished episodes are saved; continue with --resume", file=sys.stderr)
+        raise
+    finally:
+        bar.close()
+        world.close()
+    seconds = time.perf_counter() - start
+    summary = {"episodes": recorded, "attempts": attempts, "failed": failed, "frames": frames,
+               "seconds": round(seconds, 1), "root": str(args.root)}
+    print(f"recorded {recorded} episodes ({attempts} expert attempts, {failed} failed), {frames} frames, "
+          f"{seconds:.1f} s, {frames / max(seconds, 1e-9):.1f} frames/s -> {args.root}")
+    if args.push_to_hub:
+        push(args.repo_id, args.root, private=args.private)
+    return summary
+
+
+def push(repo_id: str, root: Path, private: bool = False) -> None:
+    """Push with LeRobot's own push_to_hub (needs network and a token)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    LeRobotDataset(repo_id, root=root).push_to_hub(private=private)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    try:
+        record(args)
+    except RecordError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,40 @@
+import numpy as np
+import pytest
+
+from lerobot_peract3d.keyframes import find_keyframes, next_keyframe_index
+
+
+def _moving(n):
+    return np.ones((n, 7))
+
+
+def test_gripper_change_stop_and_last_frame_are_keyframes():
+    vel = _moving(40)
+    vel[10:20] = 0.0  # a rest
+    grip = np.ones(40)
+    grip[25:] = 0  # gripper closes at 25
+    kf = find_keyframes(vel, grip)
+    assert 10 in kf and 25 in kf and kf[-1] == 39
+    # the rest fires again after the cooldown, as PerAct's rule does; merging by pose removes the repeats
+    assert kf.count(10) == 1 and 15 in kf
+    pos = np.zeros((40, 3))
+    pos[20:] = 0.3
+    merged = find_keyframes(vel, grip, eef_pos=pos)
+    assert 15 not in merged and 10 in merged and 25 in merged
+
+
+def test_adjacent_last_two_keep_the_later():
+    vel = _moving(10)
+    grip = np.ones(10)
+    grip[8:] = 0  # change at 8, last frame 9
+    assert find_keyframes(vel, grip) == [9]
+
+
+def test_next_keyframe_index_points_strictly_ahead():
+    nxt = next_keyframe_index(8, [2, 5, 7])
+    assert nxt.tolist() == [2, 2, 5, 5, 5, 7, 7, 7]
+
+
+def test_bad_shapes_are_named():
+    with pytest.raises(ValueError, match="joint_vel"):
+        find_keyframes(np.zeros((5, 7)), np.ones(6))
