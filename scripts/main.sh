@@ -1,0 +1,29 @@
+#!/usr/bin/env bash
+# The main job end to end on a small default: record a few expert demos, train peract3d briefly with
+# lerobot-train, evaluate it with lerobot-eval in the same world. Sizes can be raised with the env vars below.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup.sh
+export MUJOCO_GL="${MUJOCO_GL:-egl}" HF_HUB_OFFLINE=1
+EPISODES="${EPISODES:-2}" STEPS="${STEPS:-30}" EVAL_EPISODES="${EVAL_EPISODES:-2}"
+DATA=data/demo TRAIN=outputs/demo_train EVAL=outputs/demo_eval
+rm -rf "$DATA" "$TRAIN" "$EVAL"
+
+echo "== 1/3 record $EPISODES expert demos"
+.venv/bin/python -m conversion.record --repo-id local/demo --root "$DATA" --episodes "$EPISODES" \
+  --condition open_drawer --drawer random --seed 0
+
+echo "== 2/3 train peract3d for $STEPS steps"
+.venv/bin/lerobot-train --policy.type=peract3d --dataset.repo_id=local/demo --dataset.root="$DATA" \
+  --dataset.depth_output_unit=m --policy.device=cpu --policy.push_to_hub=false --wandb.enable=false \
+  --steps="$STEPS" --batch_size=4 --num_workers=0 --log_freq=10 --save_freq="$STEPS" --output_dir="$TRAIN"
+
+echo "== 3/3 evaluate on $EVAL_EPISODES episodes"
+.venv/bin/lerobot-eval --policy.path="$TRAIN/checkpoints/last/pretrained_model" --env.type=robosuite_drawer \
+  --env.task=open_drawer --eval.n_episodes="$EVAL_EPISODES" --eval.batch_size=1 --policy.device=cpu \
+  --output_dir="$EVAL"
+.venv/bin/python - "$EVAL/eval_info.json" <<'PY'
+import json, sys
+info = json.load(open(sys.argv[1]))
+print("pc_success:", info.get("overall", info).get("pc_success"))
+PY

@@ -1,0 +1,130 @@
+"""The recorder on the real world and LeRobot's real dataset reader/writer."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from conversion import record
+from lerobot_peract3d import schema
+from lerobot_peract3d.geometry import depth_to_world_points, valid_depth_mask
+
+REPO = "local/test_record"
+
+
+def _args(root, *extra):
+    return ["--repo-id", REPO, "--root", str(root), *extra]
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ds") / "open_drawer"
+    assert record.main(_args(root, "--episodes", "1", "--seed", "3")) == 0
+    return root
+
+
+def _points(depth_hw1, K, T):
+    depth = torch.as_tensor(np.asarray(depth_hw1), dtype=torch.float32).reshape(1, 1, 128, 128)
+    pts = depth_to_world_points(depth, torch.as_tensor(K).reshape(1, 9).float(), torch.as_tensor(T).reshape(1, 16).float())
+    return pts[0].numpy(), valid_depth_mask(depth).reshape(-1).numpy()
+
+
+def test_read_back_matches_live_simulation(recorded, world):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_peract3d.sim.world import draw_episode
+
+    ds = LeRobotDataset(REPO, root=recorded, depth_output_unit="m")
+    assert ds.meta.total_episodes == 1 and ds.num_frames > 100
+    meta = json.loads((recorded / record.METADATA_FILE).read_text())
+    assert meta["workspace_bounds"] == list(schema.WORKSPACE_BOUNDS)
+    item = ds[0]
+    assert item["task"].startswith("open the ")
+    seed = int(item["episode.seed"])
+    assert seed == 3
+    world.reset_episode(draw_episode(seed, "open_drawer", schema.DRAWERS[int(item["episode.drawer"])]))
+    live = world.render_frames()
+    for cam in schema.CAMERAS:
+        stored_depth = item[schema.depth_key(cam)]  # (1, H, W) metres
+        assert tuple(stored_depth.shape) == (1, 128, 128)
+        p_stored, ok_s = _points(stored_depth, item[schema.intrinsics_key(cam)], item[schema.extrinsics_key(cam)])
+        p_live, ok_l = _points(live[cam].depth, live[cam].intrinsics, live[cam].extrinsics)
+        ok = ok_s & ok_l
+        assert ok.mean() > 0.5, cam
+        err = np.linalg.norm(p_stored[ok] - p_live[ok], axis=1)
+        assert np.median(err) < 0.005, f"{cam}: median {np.median(err):.4f} m"
+        rgb = (item[schema.rgb_key(cam)].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+        assert np.mean(np.abs(rgb.astype(int) - live[cam].rgb.astype(int))) < 2.0, cam
+
+
+def test_actions_point_at_the_next_keyframe(recorded):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    ds = LeRobotDataset(REPO, root=recorded, depth_output_unit="m")
+    cols = ds.hf_dataset.with_format("numpy")
+    state = np.stack(cols[schema.STATE_KEY])
+    action = np.stack(cols[schema.ACTION_KEY])
+    nxt = np.stack(cols[schema.NEXT_KEYFRAME_KEY]).reshape(-1)
+    is_kf = np.stack(cols[schema.IS_KEYFRAME_KEY]).reshape(-1)
+    kf = np.flatnonzero(is_kf)
+    assert 4 <= len(kf) <= schema.MAX_KEYFRAMES
+    for t in range(0, len(state), 7):
+        np.testing.assert_allclose(action[t, :7], state[nxt[t], :7], atol=1e-6)
+        assert nxt[t] > t or t >= kf[-1]
+    assert set(np.unique(action[:, 7])) <= {0.0, 1.0}
+
+
+def test_bad_arguments_are_clear(tmp_path, recorded, capsys):
+    cases = [
+        (_args(tmp_path / "a", "--condition", "purple"), "--condition 'purple' is unknown"),
+        (_args(tmp_path / "a", "--drawer", "left"), "--drawer 'left' is unknown"),
+        (_args(tmp_path / "a", "--episodes", "0"), "--episodes must be at least 1"),
+        (_args(tmp_path / "a", "--seed", "100000"), "evaluation's"),
+        (_args(recorded), "already exists; pass --resume"),
+        (_args(tmp_path / "a", "--resume"), "no LeRobot dataset"),
+    ]
+    (tmp_path / "file").write_text("x")
+    cases.append((_args(tmp_path / "file"), "is a file"))
+    foreign = tmp_path / "foreign" / "meta"
+    foreign.mkdir(parents=True)
+    (foreign / "info.json").write_text(json.dumps({"features": {}}))
+    cases.append((_args(tmp_path / "foreign", "--resume"), "not a peract3d dataset"))
+    for argv, message in cases:
+        assert record.main(argv) == 2
+        assert message in capsys.readouterr().err, argv
+    assert (tmp_path / "file").read_text() == "x"
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL])
+def test_killed_mid_episode_keeps_finished_episodes(tmp_path, sig):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = tmp_path / "ds"
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    cmd = [sys.executable, "-m", "conversion.record", *_args(root, "--episodes", "3", "--seed", "10")]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    info = root / "meta" / "info.json"
+    deadline = time.time() + 240
+    while time.time() < deadline:  # wait for the first finished episode, then kill during the second
+        if info.is_file() and json.loads(info.read_text()).get("total_episodes", 0) >= 1:
+            break
+        time.sleep(0.5)
+    time.sleep(3.0)
+    proc.send_signal(sig)
+    proc.wait(timeout=60)
+    ds = LeRobotDataset(REPO, root=root, depth_output_unit="m")
+    assert ds.meta.total_episodes == 1
+    first_len = ds.num_frames
+    _ = ds[first_len - 1]
+    if sig == signal.SIGKILL:
+        assert record.main(_args(root, "--episodes", "1", "--resume")) == 0
+        ds = LeRobotDataset(REPO, root=root, depth_output_unit="m")
+        assert ds.meta.total_episodes == 2
+        seeds = np.unique(np.stack(ds.hf_dataset.with_format("numpy")["episode.seed"]))
+        assert seeds.tolist() == [10, 11]
