@@ -1,0 +1,96 @@
+"""Draw what the policy will see in one recorded frame: the fused, coloured point cloud of all cameras inside
+the workspace bounds, with the next keyframe's gripper pose marked.
+
+    python -m conversion.inspect data/open_drawer --episode 0 --frame 40 --out view.png
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def fused_cloud(item: dict, bounds) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) world points and (N, 3) colours in [0, 1] from every camera, cropped to `bounds`."""
+    import torch
+
+    from lerobot_peract3d import schema
+    from lerobot_peract3d.geometry import depth_to_world_points, valid_depth_mask
+
+    pts, cols = [], []
+    for cam in schema.CAMERAS:
+        depth = item[schema.depth_key(cam)].float().reshape(1, 1, schema.IMAGE_HEIGHT, schema.IMAGE_WIDTH)
+        p = depth_to_world_points(depth, item[schema.intrinsics_key(cam)][None].float(),
+                                  item[schema.extrinsics_key(cam)][None].float())[0]
+        ok = valid_depth_mask(depth).reshape(-1)
+        rgb = item[schema.rgb_key(cam)].float().permute(1, 2, 0).reshape(-1, 3)
+        pts.append(p[ok].numpy())
+        cols.append(rgb[ok].numpy())
+    pts, cols = np.concatenate(pts), np.concatenate(cols)
+    lo, hi = np.array(bounds[:3]), np.array(bounds[3:])
+    inside = np.all((pts >= lo) & (pts < hi), axis=1)
+    return pts[inside], np.clip(cols[inside], 0, 1)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m conversion.inspect", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("root", type=Path, help="dataset folder written by conversion.record")
+    ap.add_argument("--episode", type=int, default=0)
+    ap.add_argument("--frame", type=int, default=0, help="frame index within the episode")
+    ap.add_argument("--out", type=Path, default=Path("view.png"))
+    args = ap.parse_args(argv)
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from scipy.spatial.transform import Rotation
+
+    from conversion.record import METADATA_FILE
+    from lerobot_peract3d import schema
+
+    info_path = args.root / "meta" / "info.json"
+    if not info_path.is_file():
+        print(f"error: no LeRobot dataset at {args.root} ({info_path} is missing)", file=sys.stderr)
+        return 2
+    repo_id = f"local/{args.root.name}"
+    ds = LeRobotDataset(repo_id, root=args.root, episodes=[args.episode], depth_output_unit="m")
+    if not 0 <= args.frame < ds.num_frames:
+        print(f"error: episode {args.episode} has {ds.num_frames} frames; --frame {args.frame} is out of range",
+              file=sys.stderr)
+        return 2
+    item = ds[args.frame]
+    meta_path = args.root / METADATA_FILE
+    bounds = json.loads(meta_path.read_text())["workspace_bounds"] if meta_path.is_file() else schema.WORKSPACE_BOUNDS
+    pts, cols = fused_cloud(item, bounds)
+    action = item[schema.ACTION_KEY].numpy()
+    state = item[schema.STATE_KEY].numpy()
+
+    fig = plt.figure(figsize=(9, 8))
+    ax = fig.add_subplot(projection="3d")
+    ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], c=cols, s=1.5, depthshade=False, alpha=0.5)
+    rot = Rotation.from_quat(action[3:7]).as_matrix()
+    for axis, colour in zip(range(3), ("r", "g", "b")):  # the next keyframe's grip-site frame
+        ax.quiver(*action[:3], *(0.08 * rot[:, axis]), color=colour, linewidth=2.5)
+    ax.scatter(*action[:3], color="magenta", s=300, marker="*", depthshade=False, zorder=10, label="next keyframe gripper")
+    ax.scatter(*state[:3], color="orange", s=120, marker="o", depthshade=False, zorder=10, label="gripper now")
+    ax.set_xlim(bounds[0], bounds[3]); ax.set_ylim(bounds[1], bounds[4]); ax.set_zlim(bounds[2], bounds[5])
+    ax.set_xlabel("x (m)"); ax.set_ylabel("y (m)"); ax.set_zlabel("z (m)")
+    ax.view_init(elev=35, azim=-150)
+    ax.set_title(f"{item['task']}: episode {args.episode}, frame {args.frame}, {len(pts)} points in bounds\n"
+                 f"next keyframe: gripper {'open' if action[7] > 0.5 else 'closed'}")
+    ax.legend(loc="upper left")
+    fig.tight_layout()
+    fig.savefig(args.out, dpi=110)
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
