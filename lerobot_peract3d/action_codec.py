@@ -1,0 +1,107 @@
+"""The 9-D keyframe action <-> PerAct's discrete targets, and back from the network's argmaxes.
+
+Action layout (schema.ACTION_NAMES): x, y, z (world m), qx, qy, qz, qw, gripper_open, ignore_collision.
+Targets: the voxel containing the position, three euler-xyz angles in `resolution_deg` bins (72 of 5 deg),
+gripper open (2 classes), ignore collision (2 classes). Euler conversions go through scipy's Rotation; they
+are off the hot path (a handful of rows per batch).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from scipy.spatial.transform import Rotation
+from torch import Tensor
+
+from lerobot_peract3d import schema
+
+_QUAT_NORM_TOLERANCE = 0.1  # |q| outside [0.9, 1.1] is a bug upstream, not rounding
+
+
+@dataclass
+class ActionTargets:
+    voxel: Tensor  # (B, 3) long voxel index triple (i, j, k) along (x, y, z)
+    flat_index: Tensor  # (B,) long raster index (i * G + j) * G + k
+    rotation: Tensor  # (B, 3) long euler-xyz bins
+    gripper: Tensor  # (B,) long: 1 = open
+    collision: Tensor  # (B,) long: 1 = ignore collisions
+
+
+def normalize_quaternion(q: np.ndarray) -> np.ndarray:
+    """Unit xyzw quaternions (N, 4) with the sign fixed so that w >= 0, as PerAct."""
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return np.where(q[:, 3:4] < 0, -q, q)
+
+
+class ActionCodec:
+    """Encodes keyframe actions to classification targets and decodes argmax predictions to actions."""
+
+    def __init__(self, bounds=schema.WORKSPACE_BOUNDS, grid: int = 100, resolution_deg: float = 5.0):
+        if abs(360.0 / resolution_deg - round(360.0 / resolution_deg)) > 1e-6:
+            raise ValueError(f"rotation resolution {resolution_deg} deg must divide 360")
+        self.bounds = tuple(float(x) for x in bounds)
+        self.grid = grid
+        self.resolution_deg = float(resolution_deg)
+        self.num_rotation_bins = int(round(360.0 / resolution_deg))
+
+    def _lo_res(self, device) -> tuple[Tensor, Tensor]:
+        lo = torch.tensor(self.bounds[:3], dtype=torch.float64, device=device)
+        hi = torch.tensor(self.bounds[3:], dtype=torch.float64, device=device)
+        return lo, (hi - lo) / self.grid
+
+    def check(self, action: Tensor) -> None:
+        """Raise a ValueError that names the problem for NaN, non-unit quaternions or positions off the grid."""
+        if action.dim() != 2 or action.shape[-1] != schema.ACTION_DIM:
+            raise ValueError(f"action must be (B, {schema.ACTION_DIM}) {schema.ACTION_NAMES}; got {tuple(action.shape)}")
+        bad = ~torch.isfinite(action).all(-1)
+        if bad.any():
+            raise ValueError(f"action has NaN/inf values in rows {bad.nonzero().flatten().tolist()}")
+        norm = action[:, 3:7].norm(dim=-1)
+        bad = (norm - 1).abs() > _QUAT_NORM_TOLERANCE
+        if bad.any():
+            raise ValueError(f"action quaternion (qx, qy, qz, qw) is not unit length in rows "
+                             f"{bad.nonzero().flatten().tolist()}: norms {norm[bad].tolist()}")
+        lo = torch.tensor(self.bounds[:3], dtype=action.dtype, device=action.device)
+        hi = torch.tensor(self.bounds[3:], dtype=action.dtype, device=action.device)
+        pos = action[:, :3]
+        bad = ((pos < lo) | (pos >= hi)).any(-1)
+        if bad.any():
+            raise ValueError(f"action position outside the workspace bounds {self.bounds} in rows "
+                             f"{bad.nonzero().flatten().tolist()}: {pos[bad].tolist()}")
+
+    def encode(self, action: Tensor) -> ActionTargets:
+        """action (B, 9) -> ActionTargets on the action's device."""
+        self.check(action)
+        dev = action.device
+        lo, res = self._lo_res(dev)
+        voxel = torch.floor((action[:, :3].double() - lo) / res).long().clamp_(0, self.grid - 1)  # (B, 3)
+        flat = (voxel[:, 0] * self.grid + voxel[:, 1]) * self.grid + voxel[:, 2]
+        quat = normalize_quaternion(action[:, 3:7].detach().double().cpu().numpy())
+        euler = Rotation.from_quat(quat).as_euler("xyz", degrees=True) % 360.0  # (B, 3) in [0, 360)
+        bins = np.floor(euler / self.resolution_deg).astype(np.int64) % self.num_rotation_bins
+        return ActionTargets(
+            voxel=voxel, flat_index=flat,
+            rotation=torch.from_numpy(bins).to(dev),
+            gripper=(action[:, 7] > 0.5).long(),
+            collision=(action[:, 8] > 0.5).long(),
+        )
+
+    def voxel_centre(self, voxel: Tensor) -> Tensor:
+        """(B, 3) voxel indices -> (B, 3) world centres (float32)."""
+        lo, res = self._lo_res(voxel.device)
+        return (lo + (voxel.double() + 0.5) * res).float()
+
+    def bins_to_quaternion(self, bins: Tensor) -> Tensor:
+        """(B, 3) euler-xyz bins -> (B, 4) unit xyzw quaternions (w >= 0) at the bin centres."""
+        deg = (bins.detach().cpu().double().numpy() + 0.5) * self.resolution_deg
+        quat = normalize_quaternion(Rotation.from_euler("xyz", deg, degrees=True).as_quat())
+        return torch.from_numpy(quat).float().to(bins.device)
+
+    def decode(self, voxel: Tensor, rotation: Tensor, gripper: Tensor, collision: Tensor) -> Tensor:
+        """Argmax classes -> (B, 9) action: voxel centre, bin-centre quaternion, gripper and collision as 0/1."""
+        return torch.cat([
+            self.voxel_centre(voxel), self.bins_to_quaternion(rotation),
+            gripper.float()[:, None], collision.float()[:, None],
+        ], dim=-1)

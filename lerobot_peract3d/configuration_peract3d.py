@@ -1,0 +1,157 @@
+"""PerAct3DConfig: Perceiver-Actor with the paper's masked 3D voxel reconstruction, as a LeRobot policy.
+
+Import-cheap on purpose (the plugin's discovery module imports it): only lerobot's config classes and schema.
+Defaults are the paper's: 100^3 grid over schema.WORKSPACE_BOUNDS, 5^3 patches, 64 latents x 64, 6 self-attention
+layers, 5 deg rotation bins, masked reconstruction (80% of patches on 50% of samples).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot.configs import NormalizationMode, PreTrainedConfig
+from lerobot.optim import AdamWConfig
+
+from lerobot_peract3d import schema
+
+RECONSTRUCTION_MODES = ("none", "full", "masked")
+
+
+@PreTrainedConfig.register_subclass("peract3d")
+@dataclass
+class PerAct3DConfig(PreTrainedConfig):
+    """Fields group as: observation space, network, objectives, augmentation, optimizer.
+
+    The dataset's `action` column already is the next keyframe, so no delta indices are requested.
+    Depth, calibration and actions must reach the policy in physical units: every normalization is IDENTITY.
+    """
+
+    n_obs_steps: int = 1
+    normalization_mapping: dict[str, NormalizationMode] = field(default_factory=lambda: {
+        "VISUAL": NormalizationMode.IDENTITY,
+        "STATE": NormalizationMode.IDENTITY,
+        "ACTION": NormalizationMode.IDENTITY,
+    })
+    push_to_hub: bool = False
+
+    # observation space
+    cameras: list[str] = field(default_factory=lambda: list(schema.CAMERAS))
+    scene_bounds: list[float] = field(default_factory=lambda: list(schema.WORKSPACE_BOUNDS))
+    voxel_size: int = 100  # voxels per axis
+    patch_size: int = 5  # voxels per patch edge: 100 / 5 = 20 -> 8000 patches
+    max_depth_m: float = schema.MAX_DEPTH_M
+
+    # network (PerceiverIO)
+    token_dim: int = 64
+    num_latents: int = 64
+    latent_dim: int = 64
+    cross_heads: int = 1
+    cross_dim_head: int = 64
+    self_attn_layers: int = 6
+    self_heads: int = 8
+    self_dim_head: int = 64
+    decoder_dim_head: int = 32
+    decoder_ff_mult: int = 2
+    head_hidden_dim: int = 256
+    input_dropout: float = 0.1
+    attn_dropout: float = 0.1
+    rotation_resolution_deg: float = 5.0
+    text_vocab_size: int = 4096
+    text_max_len: int = 16
+
+    # objectives
+    reconstruction: str = "masked"  # "none" (PerAct) | "full" | "masked"
+    mask_ratio: float = 0.8
+    mask_sample_fraction: float = 0.5
+    # eq. 1's class-imbalance w (weight on occupied, 1 - w on empty), at the two levels of the factorized
+    # occupancy p(voxel) = p(patch) p(voxel | patch); defaults = the empty fractions measured on RLBench
+    # open-drawer (~11% of patches occupied, ~15% of the voxels of occupied patches): see
+    # losses.suggest_occupancy_weights to measure them on your data.
+    patch_occupancy_class_weight: float = 0.89
+    occupancy_class_weight: float = 0.85
+    translation_loss_weight: float = 1.0
+    rotation_loss_weight: float = 1.0
+    gripper_loss_weight: float = 1.0
+    collision_loss_weight: float = 1.0
+    occupancy_loss_weight: float = 1.0
+    rgb_loss_weight: float = 1.0
+
+    # PerAct's SE(3) augmentation (training only)
+    augment: bool = True
+    aug_translation_m: float = 0.125
+    aug_yaw_deg: float = 45.0
+    aug_yaw_step_deg: float = 5.0
+    aug_max_tries: int = 10
+
+    # optimizer: PerAct uses LAMB, which torch lacks; AdamW with PerAct's lr and weight decay
+    optimizer_lr: float = 5e-4
+    optimizer_weight_decay: float = 1e-6
+    optimizer_betas: tuple[float, float] = (0.9, 0.999)
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.reconstruction not in RECONSTRUCTION_MODES:
+            raise ValueError(f"reconstruction must be one of {RECONSTRUCTION_MODES}; got {self.reconstruction!r}")
+        if self.voxel_size % self.patch_size:
+            raise ValueError(f"voxel_size {self.voxel_size} must be a multiple of patch_size {self.patch_size}")
+        if len(self.scene_bounds) != 6:
+            raise ValueError(f"scene_bounds must be 6 numbers (x_min, y_min, z_min, x_max, y_max, z_max); "
+                             f"got {self.scene_bounds}")
+        if self.n_obs_steps != 1:
+            raise ValueError(f"peract3d uses the current frame only: n_obs_steps must be 1, got {self.n_obs_steps}")
+        for name in ("occupancy_class_weight", "patch_occupancy_class_weight"):
+            if not 0.0 < getattr(self, name) < 1.0:
+                raise ValueError(f"{name} must be in (0, 1); got {getattr(self, name)}")
+        unknown = [c for c in self.cameras if c not in schema.CAMERAS]
+        if unknown:
+            raise ValueError(f"unknown cameras {unknown}; schema.CAMERAS = {schema.CAMERAS}")
+
+    def get_optimizer_preset(self) -> AdamWConfig:
+        return AdamWConfig(lr=self.optimizer_lr, weight_decay=self.optimizer_weight_decay,
+                           betas=tuple(self.optimizer_betas))
+
+    def get_scheduler_preset(self) -> None:
+        return None
+
+    def required_input_keys(self) -> list[str]:
+        """Every observation key the policy reads, in a stable order."""
+        keys = []
+        for cam in self.cameras:
+            keys += [schema.rgb_key(cam), schema.depth_key(cam), schema.intrinsics_key(cam), schema.extrinsics_key(cam)]
+        return keys + [schema.STATE_KEY]
+
+    def validate_features(self) -> None:
+        """Check the dataset/env provides every camera's rgb, depth and calibration, and the state."""
+        have = self.input_features or {}
+        missing = [k for k in self.required_input_keys() if k not in have]
+        if missing:
+            raise ValueError(f"peract3d needs input features {missing}, missing from the dataset/env features "
+                             f"(have {sorted(have)})")
+        for cam in self.cameras:
+            for key, n in ((schema.intrinsics_key(cam), 9), (schema.extrinsics_key(cam), 16)):
+                shape = tuple(have[key].shape)
+                if int(_prod(shape)) != n:
+                    raise ValueError(f"{key} must hold {n} floats; the features declare shape {shape}")
+        if self.output_features and schema.ACTION_KEY in self.output_features:
+            shape = tuple(self.output_features[schema.ACTION_KEY].shape)
+            if shape != (schema.ACTION_DIM,):
+                raise ValueError(f"{schema.ACTION_KEY} must be ({schema.ACTION_DIM},) {schema.ACTION_NAMES}; got {shape}")
+
+    @property
+    def observation_delta_indices(self) -> None:
+        return None
+
+    @property
+    def action_delta_indices(self) -> None:
+        return None
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None
+
+
+def _prod(shape) -> int:
+    out = 1
+    for s in shape:
+        out *= int(s)
+    return out

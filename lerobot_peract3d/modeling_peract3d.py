@@ -1,0 +1,261 @@
+"""PerAct3DPolicy: RGB-D + calibration + instruction -> next keyframe action, trained with PerAct's action
+losses plus the paper's (masked) occupancy/RGB reconstruction.
+
+Data path inside the policy, all on the batch's device and batched over samples and cameras:
+  batch --_observation--> world points + colours (geometry) --(train: se3_augment)--> voxelizer
+  --(train, "masked": random_patch_mask)--> network --> losses (forward) | argmax -> ActionCodec.decode (select_action)
+
+Batch contract (after LeRobot's processors), for every cam in config.cameras:
+  schema.rgb_key(cam)         float (B, 3, H, W) in [0, 1] (uint8 is divided by 255)
+  schema.depth_key(cam)       float (B, 1, H, W) metres, or (B, H, W, 1) as the eval env sends it
+  schema.intrinsics_key(cam)  (B, 9) or (B, 3, 3); schema.extrinsics_key(cam) (B, 16) or (B, 4, 4) cam-to-world, OpenCV
+  schema.STATE_KEY            (B, 11), layout schema.STATE_SLICES
+  "task"                      list[str] (a single str is accepted)
+  schema.ACTION_KEY           (B, 9) next keyframe, training only
+Unbatched single frames ((3, H, W), (9,), (11,), ...) get a batch dimension of 1.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from lerobot.policies.pretrained import PreTrainedPolicy
+
+from lerobot_peract3d import schema
+from lerobot_peract3d.action_codec import ActionCodec
+from lerobot_peract3d.augmentation import AugmentationParams, se3_augment
+from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
+from lerobot_peract3d.geometry import depth_to_world_points, valid_depth_mask
+from lerobot_peract3d.losses import action_losses, occupancy_loss, rgb_loss, translation_loss
+from lerobot_peract3d.masking import random_patch_mask
+from lerobot_peract3d.network import NetworkConfig, PerAct3DNetwork
+from lerobot_peract3d.voxelizer import Voxelizer, VoxelBatch, patch_major_to_ijk, raster_to_patch_major
+
+FINGER_SCALE = 25.0  # robosuite Panda finger qpos spans ~[0, 0.04] m: scaled to ~[0, 1]
+MILLIMETRE_HINT = 20.0  # a typical depth above this many "metres" is millimetres
+
+
+def _depth_error(key: str) -> ValueError:
+    return ValueError(f"{key} looks like millimetres (values > {MILLIMETRE_HINT}); peract3d needs metres: "
+                      f"pass --dataset.depth_output_unit=m (LeRobotDataset(..., depth_output_unit='m'))")
+
+
+class PerAct3DPolicy(PreTrainedPolicy):
+    config_class = PerAct3DConfig
+    name = "peract3d"
+
+    def __init__(self, config: PerAct3DConfig, dataset_stats: dict | None = None, dataset_meta=None, **kwargs):
+        super().__init__(config)
+        if config.input_features:
+            config.validate_features()
+        if dataset_stats:
+            for cam in config.cameras:
+                stats = dataset_stats.get(schema.depth_key(cam))
+                if stats is not None and "mean" in stats and float(np.asarray(stats["mean"]).mean()) > MILLIMETRE_HINT:
+                    raise _depth_error(schema.depth_key(cam))
+        self.voxelizer = Voxelizer(config.scene_bounds, config.voxel_size, config.patch_size)
+        self.codec = ActionCodec(config.scene_bounds, config.voxel_size, config.rotation_resolution_deg)
+        self.model = PerAct3DNetwork(NetworkConfig(
+            grid=config.voxel_size, patch=config.patch_size, token_dim=config.token_dim,
+            num_latents=config.num_latents, latent_dim=config.latent_dim, cross_heads=config.cross_heads,
+            cross_dim_head=config.cross_dim_head, self_attn_layers=config.self_attn_layers,
+            self_heads=config.self_heads, self_dim_head=config.self_dim_head,
+            decoder_dim_head=config.decoder_dim_head, decoder_ff_mult=config.decoder_ff_mult,
+            input_dropout=config.input_dropout, attn_dropout=config.attn_dropout,
+            rotation_bins=self.codec.num_rotation_bins, proprio_dim=4,
+            text_vocab_size=config.text_vocab_size, text_max_len=config.text_max_len,
+            head_hidden_dim=config.head_hidden_dim,
+        ))
+        self.aug_params = AugmentationParams(config.aug_translation_m, config.aug_yaw_deg,
+                                             config.aug_yaw_step_deg, config.aug_max_tries)
+
+    # ---------------------------------------------------------------- LeRobot API
+    def get_optim_params(self) -> dict:
+        return self.parameters()
+
+    def reset(self) -> None:
+        """Nothing is cached between steps: each call predicts the next keyframe from the current frame."""
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        return self.select_action(batch)[:, None]  # (B, 1, 9)
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        """(B, 9) next keyframe action: argmax of every head; translation = centre of the best voxel."""
+        points, colors, valid, proprio, tasks = self._observation(batch)
+        vox = self.voxelizer(points, colors, valid)
+        out = self._run_network(vox, None, proprio, tasks, offset_patch=None, recon=False)
+        return self._decode(out)
+
+    def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
+        cfg = self.config
+        points, colors, valid, proprio, tasks = self._observation(batch)
+        if schema.ACTION_KEY not in batch:
+            raise KeyError(f"training batch has no {schema.ACTION_KEY!r} (the next keyframe action)")
+        action = batch[schema.ACTION_KEY].to(points.device, torch.float32)
+        if action.dim() == 3 and action.shape[1] == 1:  # (B, 1, 9) if someone asks for delta indices [0]
+            action = action[:, 0]
+        elif action.dim() == 1:
+            action = action[None]
+        self.codec.check(action)
+        if self.training and cfg.augment:
+            points, action = se3_augment(points, action, cfg.scene_bounds, self.aug_params)
+        vox = self.voxelizer(points, colors, valid)
+        hidden = None
+        if self.training and cfg.reconstruction == "masked":
+            hidden = random_patch_mask(vox.batch_size, vox.num_patches, cfg.mask_ratio, cfg.mask_sample_fraction,
+                                       device=points.device)
+        tg = self.codec.encode(action)
+        p3 = cfg.patch_size**3
+        target_id = raster_to_patch_major(tg.voxel, vox.grid, vox.patch)  # (B,) patch-major voxel ids
+        target_patch, target_offset = target_id // p3, target_id % p3
+        recon = cfg.reconstruction != "none"
+        out = self._run_network(vox, hidden, proprio, tasks, offset_patch=target_patch, recon=recon)
+
+        terms = {"translation": translation_loss(out.translation_patch, out.translation_offset,
+                                                 target_patch, target_offset)}
+        terms.update(action_losses(out.rotation, out.gripper, out.collision, tg.rotation, tg.gripper,
+                                   tg.collision))
+        if recon:
+            w = cfg.occupancy_class_weight
+            terms["occupancy"] = occupancy_loss(out.occupancy_patch, vox.patch_occupied, out.occupancy_voxel,
+                                                vox.voxel_occupied, cfg.patch_occupancy_class_weight, w)
+            terms["rgb"] = rgb_loss(out.rgb, vox.voxel_rgb, vox.voxel_occupied, w)
+        weights = {"translation": cfg.translation_loss_weight, "rotation": cfg.rotation_loss_weight,
+                   "gripper": cfg.gripper_loss_weight, "collision": cfg.collision_loss_weight,
+                   "occupancy": cfg.occupancy_loss_weight, "rgb": cfg.rgb_loss_weight}
+        loss = sum(weights[k] * v for k, v in terms.items())
+
+        with torch.no_grad():
+            info = {k: float(v) for k, v in terms.items()}
+            best_patch = out.translation_patch.argmax(-1)
+            info["translation_patch_accuracy"] = float((best_patch == target_patch).float().mean())
+            info["translation_offset_accuracy"] = float((out.translation_offset.argmax(-1) == target_offset).float().mean())
+            info["rotation_accuracy"] = float((out.rotation.argmax(-1) == tg.rotation).float().mean())
+            info["gripper_accuracy"] = float((out.gripper.argmax(-1) == tg.gripper).float().mean())
+            info["collision_accuracy"] = float((out.collision.argmax(-1) == tg.collision).float().mean())
+            info["occupied_patches_per_sample"] = float(vox.patch_occupied.sum()) / vox.batch_size
+            if recon:
+                pred, true = out.occupancy_patch > 0, vox.patch_occupied
+                info["patch_occupancy_iou"] = float((pred & true).sum() / (pred | true).sum().clamp(min=1))
+                pred, true = out.occupancy_voxel > 0, vox.voxel_occupied
+                info["voxel_occupancy_iou"] = float((pred & true).sum() / (pred | true).sum().clamp(min=1))
+            if hidden is not None:
+                info["masked_samples"] = float(hidden.any(-1).float().mean())
+        return loss, info
+
+    # ---------------------------------------------------------------- internals
+    def _run_network(self, vox: VoxelBatch, hidden: Tensor | None, proprio: Tensor, tasks: list[str], *,
+                     offset_patch: Tensor | None, recon: bool):
+        visible = torch.ones_like(vox.patch_id, dtype=torch.bool)  # (V,)
+        if hidden is not None:
+            visible = ~hidden[vox.patch_sample, vox.patch_id]
+        recon_rows = torch.arange(vox.patch_id.numel(), device=proprio.device) if recon else None
+        return self.model(vox.patch_features, vox.patch_sample, vox.patch_id, visible, hidden, proprio, tasks,
+                          offset_patch=offset_patch, occupancy=recon, recon_rows=recon_rows)
+
+    def _decode(self, out) -> Tensor:
+        """Exact argmax of log p(voxel) over all G^3 voxels, and of every other head."""
+        ijk = patch_major_to_ijk(out.translation_log_probs().argmax(-1), self.config.voxel_size,
+                                 self.config.patch_size)
+        return self.codec.decode(ijk, out.rotation.argmax(-1), out.gripper.argmax(-1), out.collision.argmax(-1))
+
+    def _observation(self, batch: dict) -> tuple[Tensor, Tensor, Tensor, Tensor, list[str]]:
+        """batch -> points (B, N, 3), colours (B, N, 3) in [-1, 1], valid (B, N), proprio (B, 4), tasks.
+        N = cameras x H x W; every camera is back-projected in one batched call."""
+        cfg = self.config
+        for key in cfg.required_input_keys():
+            if key not in batch:
+                raise KeyError(f"batch is missing {key!r} (peract3d reads {cfg.required_input_keys()})")
+        dev = next(self.parameters()).device
+        rgbs, depths, ks, ts = [], [], [], []
+        for cam in cfg.cameras:
+            rgb = _image(batch[schema.rgb_key(cam)], 3, schema.rgb_key(cam)).to(dev)  # (B, 3, H, W)
+            if rgb.dtype == torch.uint8:
+                rgb = rgb.float() / 255.0
+            depth = _image(batch[schema.depth_key(cam)], 1, schema.depth_key(cam)).to(dev, torch.float32)
+            if rgb.shape[0] != depth.shape[0] or rgb.shape[-2:] != depth.shape[-2:]:
+                raise ValueError(f"{schema.rgb_key(cam)} has shape {tuple(rgb.shape)} but {schema.depth_key(cam)} "
+                                 f"has {tuple(depth.shape)}: image and depth must be the same size")
+            _check_metres(depth, schema.depth_key(cam))
+            b = rgb.shape[0]
+            ks.append(_calibration(batch[schema.intrinsics_key(cam)], 3, b, schema.intrinsics_key(cam)).to(dev))
+            ts.append(_calibration(batch[schema.extrinsics_key(cam)], 4, b, schema.extrinsics_key(cam)).to(dev))
+            rgbs.append(rgb.float())
+            depths.append(depth)
+        b = rgbs[0].shape[0]
+        shapes = {tuple(r.shape) for r in rgbs}
+        if len(shapes) != 1:
+            raise ValueError(f"all cameras must share one image size and batch size; got {sorted(shapes)}")
+        c, (h, w) = len(cfg.cameras), rgbs[0].shape[-2:]
+        depth = torch.stack(depths, 1).reshape(b * c, 1, h, w)  # (B*C, 1, H, W)
+        points = depth_to_world_points(depth, torch.stack(ks, 1).flatten(0, 1), torch.stack(ts, 1).flatten(0, 1))
+        points = points.reshape(b, c * h * w, 3)  # (B, C*H*W, 3)
+        valid = valid_depth_mask(depth, cfg.max_depth_m).reshape(b, c * h * w)
+        colors = torch.stack(rgbs, 1).permute(0, 1, 3, 4, 2).reshape(b, c * h * w, 3) * 2.0 - 1.0  # [-1, 1]
+
+        state = batch[schema.STATE_KEY].to(dev, torch.float32)
+        if state.dim() == 1:
+            state = state[None]
+        if state.shape != (b, schema.STATE_DIM):
+            raise ValueError(f"{schema.STATE_KEY} must be (B={b}, {schema.STATE_DIM}); got {tuple(state.shape)}")
+        sl = schema.STATE_SLICES
+        proprio = torch.cat([state[:, sl["gripper_open"]], state[:, sl["fingers"]] * FINGER_SCALE,
+                             state[:, sl["time"]]], -1)  # (B, 4) PerAct's proprio
+
+        if "task" not in batch:
+            raise KeyError("batch has no 'task' (the language instruction, list[str]); LeRobot datasets and envs "
+                           "provide it: check the dataset's tasks or the env's task_description")
+        tasks = batch["task"]
+        tasks = [tasks] if isinstance(tasks, str) else list(tasks)
+        if len(tasks) == 1 and b > 1:
+            tasks = tasks * b
+        if len(tasks) != b:
+            raise ValueError(f"'task' has {len(tasks)} instructions for a batch of {b}")
+        return points, colors, valid, proprio, tasks
+
+
+def _image(x: Tensor, channels: int, key: str) -> Tensor:
+    """Any of (B, C, H, W), (B, H, W, C), (C, H, W), (H, W, C), and (H, W) for depth -> (B, C, H, W).
+    The layout is read from where the size-`channels` dim is."""
+    if not isinstance(x, Tensor):
+        x = torch.as_tensor(np.asarray(x))
+    if x.dim() == 2 and channels == 1:
+        x = x[None, None]
+    if x.dim() == 3:
+        x = x[None]
+    if x.dim() != 4:
+        raise ValueError(f"{key} must be (B, {channels}, H, W); got shape {tuple(x.shape)}")
+    if x.shape[1] == channels:
+        return x
+    if x.shape[-1] == channels:
+        return x.permute(0, 3, 1, 2)
+    raise ValueError(f"{key} must have {channels} channel(s) as (B, {channels}, H, W) or (B, H, W, {channels}); "
+                     f"got shape {tuple(x.shape)}")
+
+
+def _calibration(x: Tensor, n: int, batch_size: int, key: str) -> Tensor:
+    """(B, n*n), (B, n, n), (n*n,), (n, n) -> (B, n, n) float32; a single matrix is shared by the batch."""
+    x = torch.as_tensor(x, dtype=torch.float32)
+    if x.dim() >= 1 and x.shape[-1] == n * n:
+        x = x.reshape(-1, n, n)
+    elif x.dim() >= 2 and x.shape[-2:] == (n, n):
+        x = x.reshape(-1, n, n)
+    else:
+        raise ValueError(f"{key} must be ({n * n},) or ({n}, {n}) per sample; got shape {tuple(x.shape)}")
+    if x.shape[0] == 1 and batch_size > 1:
+        x = x.expand(batch_size, n, n)
+    if x.shape[0] != batch_size:
+        raise ValueError(f"{key} has {x.shape[0]} matrices for a batch of {batch_size}")
+    return x
+
+
+def _check_metres(depth: Tensor, key: str) -> None:
+    """Millimetre depth would silently voxelize to nothing (all beyond max depth): refuse it loudly."""
+    sample = depth[..., ::8, ::8]
+    sample = sample[torch.isfinite(sample) & (sample > 0)]
+    if sample.numel() and float(sample.median()) > MILLIMETRE_HINT:
+        raise _depth_error(key)

@@ -1,0 +1,163 @@
+"""Point clouds to PerAct's voxel grid, stored sparsely in patch-major order.
+
+PerAct fuses every camera's points into a 100^3 grid whose voxels carry 10 features: mean xyz of the points
+(world metres), mean RGB in [-1, 1], occupancy, and the voxel's normalized index coordinates in (-1, 1).
+The network then cuts the grid into 5^3 patches. Two choices keep this cheap on a CPU:
+
+- voxel ids are *patch-major* (id = patch * p^3 + offset inside the patch), so a (B, P^3, p^3) view of any
+  per-voxel tensor is already the patch layout: no 100^3 permute is ever done;
+- only occupied voxels and occupied patches are materialized (~1.5% / ~11% of the grid on real scenes); the
+  dense 10-channel grid exists only on request (`VoxelBatch.dense`, for tests and pictures).
+
+The scatter-mean is a scatter-add of features and counts into the occupied patches, then a divide.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from lerobot_peract3d import schema
+
+NUM_FEATURES = 10  # mean xyz (3), mean rgb (3), occupancy (1), normalized index coords (3)
+
+
+def raster_to_patch_major(ijk: Tensor, grid: int, patch: int) -> Tensor:
+    """Voxel index triples (..., 3) -> patch-major flat ids (...)."""
+    n = grid // patch
+    p, w = ijk // patch, ijk % patch
+    return ((p[..., 0] * n + p[..., 1]) * n + p[..., 2]) * patch**3 + (w[..., 0] * patch + w[..., 1]) * patch + w[..., 2]
+
+
+def patch_major_to_ijk(ids: Tensor, grid: int, patch: int) -> Tensor:
+    """Patch-major flat ids (...) -> voxel index triples (..., 3)."""
+    n = grid // patch
+    pid, off = ids // patch**3, ids % patch**3
+    p = torch.stack([pid // (n * n), (pid // n) % n, pid % n], dim=-1)
+    w = torch.stack([off // (patch * patch), (off // patch) % patch, off % patch], dim=-1)
+    return p * patch + w
+
+
+@dataclass
+class VoxelBatch:
+    """A batch of voxelized scenes. V = occupied patches over the whole batch, rows sorted by (sample, patch)."""
+
+    batch_size: int
+    grid: int
+    patch: int
+    patch_sample: Tensor  # (V,) long
+    patch_id: Tensor  # (V,) long, in [0, (grid/patch)^3)
+    patch_features: Tensor  # (V, patch^3, 10): PerAct's features for every voxel of each occupied patch
+    voxel_occupied: Tensor  # (V, patch^3) bool: which voxels of each occupied patch hold points
+    voxel_count: Tensor  # (V, patch^3) float: points per voxel
+    patch_occupied: Tensor  # (B, P^3) bool
+
+    @property
+    def num_patches(self) -> int:
+        return (self.grid // self.patch) ** 3
+
+    @property
+    def voxel_rgb(self) -> Tensor:
+        """(V, patch^3, 3) mean RGB in [-1, 1] (0 for empty voxels)."""
+        return self.patch_features[..., 3:6]
+
+    @property
+    def occupancy(self) -> Tensor:
+        """(B, P^3, patch^3) bool occupancy of every voxel (dense; for tests and statistics)."""
+        out = torch.zeros(self.batch_size * self.num_patches, self.patch**3, dtype=torch.bool,
+                          device=self.voxel_occupied.device)
+        out[self.patch_sample * self.num_patches + self.patch_id] = self.voxel_occupied
+        return out.reshape(self.batch_size, self.num_patches, self.patch**3)
+
+    def dense(self) -> Tensor:
+        """The full grid (B, 10, G, G, G) in raster (i, j, k) = (x, y, z) order. Expensive: tests/pictures only."""
+        g, p, b = self.grid, self.patch, self.batch_size
+        dev = self.patch_features.device
+        pm = torch.arange(g**3, device=dev)
+        flat = torch.zeros(b, g**3, NUM_FEATURES, device=dev)  # (B, G^3 patch-major, 10)
+        # empty voxels still carry their index coordinates, as in PerAct
+        flat[..., 7:10] = _normalized_coords(patch_major_to_ijk(pm, g, p), g)
+        flat = flat.reshape(b * self.num_patches, p**3, NUM_FEATURES)
+        flat[self.patch_sample * self.num_patches + self.patch_id] = self.patch_features
+        flat = flat.reshape(b, g**3, NUM_FEATURES)
+        raster = patch_major_to_ijk(pm, g, p)  # (G^3, 3)
+        out = torch.empty_like(flat)
+        out[:, (raster[:, 0] * g + raster[:, 1]) * g + raster[:, 2]] = flat
+        return out.permute(0, 2, 1).reshape(b, NUM_FEATURES, g, g, g)
+
+
+def _normalized_coords(ijk: Tensor, grid: int) -> Tensor:
+    """Voxel index -> coordinate of its centre in (-1, 1)."""
+    return (ijk.float() + 0.5) * (2.0 / grid) - 1.0
+
+
+class Voxelizer:
+    """Scatter-mean voxelization of batched point clouds on their own device.
+
+    Points outside `bounds` (x_min, y_min, z_min, x_max, y_max, z_max) or flagged invalid are dropped.
+    Two passes and no sort: (1) mark the occupied patches of the batch (a bool scatter over B * P^3 bins),
+    (2) scatter-add every point's [xyz, rgb, 1] into a compact (V * p^3) table of just those patches. Dropped
+    points go to one extra dump row, so no point is ever gathered or compacted.
+    """
+
+    def __init__(self, bounds=schema.WORKSPACE_BOUNDS, grid: int = 100, patch: int = 5):
+        if grid % patch:
+            raise ValueError(f"grid size {grid} must be a multiple of patch size {patch}")
+        if len(bounds) != 6 or any(bounds[i + 3] <= bounds[i] for i in range(3)):
+            raise ValueError(f"bounds must be (x_min, y_min, z_min, x_max, y_max, z_max); got {bounds}")
+        self.bounds = tuple(float(x) for x in bounds)
+        self.grid, self.patch = grid, patch
+        p = torch.arange(patch)
+        self._offsets = torch.stack(torch.meshgrid(p, p, p, indexing="ij"), -1).reshape(-1, 3)  # (p^3, 3)
+
+    def voxel_size(self) -> Tensor:
+        """(3,) edge length of a voxel per axis, metres."""
+        lo, hi = torch.tensor(self.bounds[:3]), torch.tensor(self.bounds[3:])
+        return (hi - lo) / self.grid
+
+    def __call__(self, points: Tensor, rgb: Tensor, valid: Tensor | None = None) -> VoxelBatch:
+        """points (B, N, 3) world metres, rgb (B, N, 3) in [-1, 1], valid (B, N) bool -> VoxelBatch."""
+        b, n, _ = points.shape
+        dev, dt = points.device, points.dtype
+        g, p = self.grid, self.patch
+        m = g // p  # patches per axis
+        npatch, p3 = m**3, p**3
+        lo = torch.tensor(self.bounds[:3], device=dev, dtype=dt)
+        hi = torch.tensor(self.bounds[3:], device=dev, dtype=dt)
+        inv = g / (hi - lo)
+        ijk_f = torch.floor(torch.addcmul(-lo * inv, points, inv))  # (B, N, 3) voxel index as float
+        keep = ((ijk_f >= 0) & (ijk_f < g)).all(-1)  # (B, N); NaN fails both tests
+        if valid is not None:
+            keep &= valid
+        # float arithmetic on exact small integers (< 2^24) is much cheaper than int64 division on a CPU
+        pf = torch.floor(ijk_f / p)  # (B, N, 3) patch coordinates
+        patch = pf @ torch.tensor([m * m, m, 1.0], device=dev, dtype=dt)  # (B, N) patch id
+        offset = (ijk_f - pf * p) @ torch.tensor([p * p, p, 1.0], device=dev, dtype=dt)  # (B, N) voxel in patch
+        sample = torch.arange(b, device=dev, dtype=dt)[:, None] * npatch
+        dump = b * npatch
+        gpatch = torch.where(keep, patch + sample, dump).long().flatten()  # (B*N,) dropped points -> dump
+        occupied = torch.zeros(dump + 1, dtype=torch.bool, device=dev)
+        occupied[gpatch] = True
+        occupied[dump] = False
+        patch_u = occupied.nonzero().flatten()  # (V,) sorted batch-flat patch ids
+        v = patch_u.numel()
+        row_of = torch.cumsum(occupied, 0) - 1  # (B*P^3 + 1,) row of each occupied patch
+        row_of[dump] = v  # dump row
+        cell = row_of[gpatch] * p3 + torch.where(keep, offset, 0.0).long().flatten()  # (B*N,) compact table row
+        src = torch.cat([points, rgb.to(dt), torch.ones(b, n, 1, device=dev, dtype=dt)], -1).reshape(-1, 7)
+        acc = torch.zeros((v + 1) * p3, 7, device=dev, dtype=dt).scatter_add_(0, cell[:, None].expand(-1, 7), src)
+        acc = acc[: v * p3].reshape(v, p3, 7)  # (V, p^3, 7) sums of [xyz, rgb] and counts
+        count = acc[..., 6]
+        occ = count > 0
+        pid = patch_u % npatch
+        base = torch.stack([pid // (m * m), (pid // m) % m, pid % m], -1) * p  # (V, 3) first voxel of each patch
+        coords = _normalized_coords(base[:, None, :] + self._offsets.to(dev)[None], g)  # (V, p^3, 3)
+        means = acc[..., :6] / count.clamp(min=1)[..., None]  # (V, p^3, 6), 0 where empty
+        features = torch.cat([means, occ[..., None].to(dt), coords], -1)  # (V, p^3, 10)
+        return VoxelBatch(
+            batch_size=b, grid=g, patch=p, patch_sample=patch_u // npatch, patch_id=pid,
+            patch_features=features, voxel_occupied=occ, voxel_count=count,
+            patch_occupied=occupied[:dump].reshape(b, npatch),
+        )

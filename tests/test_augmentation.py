@@ -1,0 +1,49 @@
+"""SE(3) augmentation: points and action move together, within the stated ranges, and stay on the grid."""
+
+import math
+
+import torch
+from scipy.spatial.transform import Rotation
+
+from lerobot_peract3d import schema
+from lerobot_peract3d.augmentation import AugmentationParams, se3_augment
+
+
+def test_points_and_action_move_rigidly_together():
+    g = torch.Generator().manual_seed(0)
+    b = 64
+    action = torch.zeros(b, schema.ACTION_DIM)
+    action[:, :3] = torch.tensor([0.15, 0.0, 1.2]) + (torch.rand(b, 3, generator=g) - 0.5) * 0.3
+    action[:, 3:7] = torch.from_numpy(Rotation.random(b, random_state=0).as_quat()).float()
+    points = action[:, None, :3] + torch.randn(b, 100, 3, generator=g) * 0.2
+    new_points, new_action = se3_augment(points, action, schema.WORKSPACE_BOUNDS, AugmentationParams(), generator=g)
+    t = new_action[:, :3] - action[:, :3]
+    assert (t.abs() <= 0.125 + 1e-6).all() and t.abs().max() > 0.05
+    # distances to the keyframe position are preserved, and the yaw is a multiple of 5 deg within +-45
+    d0 = (points - action[:, None, :3]).norm(dim=-1)
+    d1 = (new_points - new_action[:, None, :3]).norm(dim=-1)
+    torch.testing.assert_close(d0, d1, atol=1e-5, rtol=0)
+    delta = Rotation.from_quat(new_action[:, 3:7].double().numpy()) * Rotation.from_quat(action[:, 3:7].double().numpy()).inv()
+    rotvec = delta.as_rotvec()
+    assert abs(rotvec[:, :2]).max() < 1e-5  # about world z only
+    yaw_deg = torch.from_numpy(rotvec[:, 2]) * 180 / math.pi
+    assert (yaw_deg.abs() <= 45 + 1e-4).all() and ((yaw_deg / 5 - (yaw_deg / 5).round()).abs() < 1e-3).all()
+    assert len(set((yaw_deg / 5).round().int().tolist())) > 5
+    # the same yaw rotates the points about the keyframe position
+    rz = torch.from_numpy(delta.as_matrix()).float()
+    expected = (points - action[:, None, :3]) @ rz.transpose(1, 2) + new_action[:, None, :3]
+    torch.testing.assert_close(new_points, expected, atol=1e-5, rtol=0)
+    lo, hi = torch.tensor(schema.WORKSPACE_BOUNDS[:3]), torch.tensor(schema.WORKSPACE_BOUNDS[3:])
+    assert ((new_action[:, :3] >= lo) & (new_action[:, :3] < hi)).all()
+
+
+def test_no_valid_candidate_means_no_augmentation():
+    action = torch.zeros(2, schema.ACTION_DIM)
+    action[:, 3:7] = torch.tensor([0.0, 0.0, 0.0, 1.0])
+    action[:, :3] = torch.tensor(schema.WORKSPACE_BOUNDS[:3])  # on the corner: most shifts leave the grid
+    tight = (*schema.WORKSPACE_BOUNDS[:3], *(x + 1e-3 for x in schema.WORKSPACE_BOUNDS[:3]))
+    points = torch.randn(2, 10, 3)
+    new_points, new_action = se3_augment(points, action, tight, AugmentationParams(max_tries=3),
+                                         generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(new_points, points)
+    torch.testing.assert_close(new_action, action)

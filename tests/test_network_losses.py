@@ -1,0 +1,137 @@
+"""Network shapes, losses (finite, consistent with their definitions) and a tiny overfit."""
+
+import math
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+sys.path.insert(0, str(Path(__file__).parent))
+from peract3d_scene import frame, to_policy_batch  # noqa: E402
+
+from lerobot_peract3d import schema  # noqa: E402
+from lerobot_peract3d.configuration_peract3d import PerAct3DConfig  # noqa: E402
+from lerobot_peract3d.losses import (  # noqa: E402
+    suggest_occupancy_weights, translation_loss, weighted_bce, rgb_loss,
+)
+from lerobot_peract3d.modeling_peract3d import PerAct3DPolicy  # noqa: E402
+from lerobot_peract3d.network import NetworkConfig, PerAct3DNetwork  # noqa: E402
+from lerobot_peract3d.text import tokenize  # noqa: E402
+from lerobot_peract3d.voxelizer import Voxelizer  # noqa: E402
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """One intra-op thread: on a 2-core machine shared with other jobs, 2 OpenMP threads can run 40x slower."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+TINY = dict(device="cpu", voxel_size=40, patch_size=5, num_latents=16, latent_dim=32, token_dim=32,
+            self_attn_layers=2, self_heads=4, self_dim_head=16, cross_dim_head=32, decoder_dim_head=16,
+            head_hidden_dim=64)
+
+
+def tiny_policy(**kw) -> PerAct3DPolicy:
+    torch.manual_seed(0)
+    return PerAct3DPolicy(PerAct3DConfig(**{**TINY, **kw}))
+
+
+def test_network_shapes():
+    cfg = NetworkConfig(grid=20, patch=5, token_dim=32, num_latents=8, latent_dim=32, self_attn_layers=1,
+                        self_heads=2, self_dim_head=16, decoder_dim_head=16, head_hidden_dim=32)
+    net = PerAct3DNetwork(cfg)
+    vox = Voxelizer((0, 0, 0, 1, 1, 1), 20, 5)(torch.rand(3, 300, 3), torch.rand(3, 300, 3) * 2 - 1)
+    v = vox.patch_id.numel()
+    hidden = torch.zeros(3, 64, dtype=torch.bool)
+    hidden[1, ::2] = True
+    visible = ~hidden[vox.patch_sample, vox.patch_id]
+    args = (vox.patch_features, vox.patch_sample, vox.patch_id, visible, hidden, torch.zeros(3, 4), ["a", "b c", ""])
+    out = net(*args, offset_patch=torch.tensor([0, 5, 63]), occupancy=True, recon_rows=torch.arange(v))
+    assert out.translation_patch.shape == (3, 64) and out.translation_offset.shape == (3, 125)
+    assert out.occupancy_patch.shape == (3, 64) and out.occupancy_voxel.shape == (v, 125)
+    assert out.rgb.shape == (v, 125, 3) and out.rgb.abs().max() < 1
+    assert out.rotation.shape == (3, 3, 72) and out.gripper.shape == (3, 2) and out.collision.shape == (3, 2)
+    full = net(*args)  # inference layout: offsets at every patch, a distribution over all 8000 voxels
+    lp = full.translation_log_probs()
+    assert lp.shape == (3, 20**3)
+    torch.testing.assert_close(lp.exp().sum(-1), torch.ones(3))
+
+
+def test_translation_loss_is_ce_over_all_voxels():
+    torch.manual_seed(0)
+    patch, offset = torch.randn(2, 8), torch.randn(2, 8, 125)
+    target = torch.tensor([3 * 125 + 17, 7 * 125 + 0])
+    joint = (patch.log_softmax(-1)[..., None] + offset.log_softmax(-1)).flatten(1)  # (2, 1000)
+    ours = translation_loss(patch, offset[torch.arange(2), target // 125], target // 125, target % 125)
+    torch.testing.assert_close(ours, F.nll_loss(joint, target))
+
+
+def test_weighted_bce_and_rgb():
+    logits, target, w = torch.randn(50), torch.rand(50) > 0.8, 0.9
+    p = torch.sigmoid(logits)
+    per = -(w * target * torch.log(p) + (1 - w) * (~target) * torch.log(1 - p))
+    weights = torch.where(target, w, 1 - w)
+    torch.testing.assert_close(weighted_bce(logits, target, w), per.sum() / weights.sum())
+    assert weighted_bce(torch.zeros(0), torch.zeros(0, dtype=torch.bool), w) == 0
+    occ = torch.tensor([True, False, True])
+    pred, tgt = torch.zeros(3, 3), torch.ones(3, 3)
+    assert rgb_loss(pred, tgt, occ, 0.5) == pytest.approx(0.5 * 3)  # squared error summed over channels
+    assert rgb_loss(pred, tgt, torch.zeros(3, dtype=torch.bool), 0.5) == 0
+    assert suggest_occupancy_weights(torch.tensor([True, False, False, False]), occ) == (0.75, pytest.approx(1 / 3))
+
+
+def test_text_tokens_tell_drawers_apart():
+    ids, mask = tokenize([schema.instruction("top"), schema.instruction("bottom"), "Open the TOP drawer!"])
+    assert not torch.equal(ids[0], ids[1]) and torch.equal(ids[0], ids[2])
+    assert mask.sum(1).tolist() == [4, 4, 4]
+
+
+@pytest.mark.parametrize("reconstruction", ["none", "full", "masked"])
+def test_losses_finite_incl_empty_cloud(reconstruction):
+    policy = tiny_policy(reconstruction=reconstruction)
+    policy.train()
+    batch = to_policy_batch([frame(seed=0), frame(seed=1)])
+    for cam in schema.CAMERAS:  # second sample: every depth invalid
+        batch[schema.depth_key(cam)][1] = float("nan")
+    loss, info = policy(batch)
+    assert torch.isfinite(loss)
+    expected = {"translation", "rotation", "gripper", "collision"} | (
+        set() if reconstruction == "none" else {"occupancy", "rgb"})
+    assert expected <= set(info) and all(math.isfinite(info[k]) for k in expected)
+    loss.backward()
+    assert all(torch.isfinite(p.grad).all() for p in policy.parameters() if p.grad is not None)
+    for cam in schema.CAMERAS:  # an all-invalid batch still gives finite losses and an action
+        batch[schema.depth_key(cam)][:] = 0.0
+    loss, _ = policy(batch)
+    assert torch.isfinite(loss)
+    policy.eval()
+    action = policy.select_action(batch)
+    assert action.shape == (2, schema.ACTION_DIM) and torch.isfinite(action).all()
+
+
+def test_tiny_model_overfits_and_uses_language():
+    """Same scene, two instructions, two targets: after a short fit each instruction gets its own target."""
+    torch.manual_seed(0)
+    policy = tiny_policy(reconstruction="full", augment=False, input_dropout=0.0, attn_dropout=0.0)
+    frames = [frame(drawer="top", seed=0), frame(drawer="bottom", seed=0)]
+    frames[1][schema.ACTION_KEY] = frames[1][schema.ACTION_KEY].copy()
+    frames[1][schema.ACTION_KEY][:3] += (0.15, -0.2, 0.1)
+    frames[1][schema.ACTION_KEY][7:] = (1.0, 0.0)
+    batch = to_policy_batch(frames)
+    opt = torch.optim.AdamW(policy.parameters(), lr=2e-3)
+    policy.train()
+    for _ in range(150):
+        loss, info = policy(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    policy.eval()
+    action = policy.select_action(batch)
+    voxel = (torch.tensor(schema.WORKSPACE_BOUNDS[3:]) - torch.tensor(schema.WORKSPACE_BOUNDS[:3])) / 40
+    err_voxels = ((action[:, :3] - batch[schema.ACTION_KEY][:, :3]) / voxel).norm(dim=-1)
+    assert (err_voxels < 2).all(), (err_voxels, info)
+    assert torch.equal(action[:, 7:], batch[schema.ACTION_KEY][:, 7:])

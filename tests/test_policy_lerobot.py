@@ -1,0 +1,172 @@
+"""The policy through LeRobot's own machinery: dataset -> make_policy / make_pre_post_processors -> forward,
+select_action, save_pretrained / from_pretrained, and the errors a user can hit."""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).parent))
+from peract3d_scene import frame  # noqa: E402
+
+from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: E402
+from lerobot.policies.factory import make_policy, make_pre_post_processors  # noqa: E402
+
+from lerobot_peract3d import schema  # noqa: E402
+from lerobot_peract3d.configuration_peract3d import PerAct3DConfig  # noqa: E402
+from lerobot_peract3d.modeling_peract3d import PerAct3DPolicy  # noqa: E402
+
+SMALL = dict(device="cpu", voxel_size=40, patch_size=5, num_latents=16, latent_dim=32, token_dim=32,
+             self_attn_layers=2, self_heads=4, self_dim_head=16, cross_dim_head=32, decoder_dim_head=16,
+             head_hidden_dim=64)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """One intra-op thread: on a 2-core machine shared with other jobs, 2 OpenMP threads can run 40x slower."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    """Two short episodes of the synthetic box scene, written and read back by LeRobotDataset."""
+    root = tmp_path_factory.mktemp("ds") / "peract3d_test"
+    ds = LeRobotDataset.create("local/peract3d_test", fps=schema.FPS, features=schema.dataset_features(),
+                               root=root, robot_type="panda", use_videos=False)
+    for ep, drawer in enumerate(("top", "bottom")):
+        for i in range(3):
+            f = frame(box_centre=(0.1 + 0.05 * i, 0.05 * ep, 0.9), drawer=drawer, seed=10 * ep + i)
+            ds.add_frame(f)
+        ds.save_episode()
+    ds.finalize()
+    return LeRobotDataset("local/peract3d_test", root=root, depth_output_unit="m")
+
+
+def first_batch(ds, n=4):
+    return next(iter(torch.utils.data.DataLoader(ds, batch_size=n, shuffle=False, num_workers=0)))
+
+
+def build(ds, **kw):
+    cfg = PerAct3DConfig(**{**SMALL, **kw})
+    torch.manual_seed(0)
+    policy = make_policy(cfg, ds_meta=ds.meta)
+    pre, post = make_pre_post_processors(cfg, dataset_stats=ds.meta.stats)
+    return cfg, policy, pre, post
+
+
+def test_dataset_features_reach_the_policy(dataset):
+    cfg, policy, pre, post = build(dataset)
+    assert isinstance(policy, PerAct3DPolicy)
+    assert set(cfg.required_input_keys()) <= set(cfg.input_features)
+    assert tuple(cfg.output_features[schema.ACTION_KEY].shape) == (schema.ACTION_DIM,)
+    assert tuple(cfg.input_features[schema.depth_key("front")].shape) == (1, schema.IMAGE_HEIGHT, schema.IMAGE_WIDTH)
+
+
+def test_train_step_and_select_action(dataset):
+    cfg, policy, pre, post = build(dataset)
+    batch = pre(first_batch(dataset))
+    assert batch[schema.rgb_key("front")].max() <= 1.0  # processors leave RGB in [0, 1]
+    depth = batch[schema.depth_key("front")]
+    assert depth[depth > 0].median() < 3  # metres, not normalized
+    policy.train()
+    loss, info = policy.forward(batch)
+    assert torch.isfinite(loss) and {"translation", "rotation", "occupancy", "rgb"} <= set(info)
+    loss.backward()
+    opt = cfg.get_optimizer_preset().build(policy.get_optim_params())
+    opt.step()
+
+    policy.eval()
+    policy.reset()
+    item = dataset[0]  # one unbatched frame, as at inference
+    obs = {k: v for k, v in item.items() if k.startswith("observation.")} | {"task": item["task"]}
+    action = post(policy.select_action(pre(obs)))
+    assert action.shape == (1, schema.ACTION_DIM) and torch.isfinite(action).all()
+    lo, hi = torch.tensor(schema.WORKSPACE_BOUNDS[:3]), torch.tensor(schema.WORKSPACE_BOUNDS[3:])
+    assert ((action[0, :3] >= lo) & (action[0, :3] <= hi)).all()
+    torch.testing.assert_close(action[0, 3:7].norm(), torch.tensor(1.0))
+    chunk = policy.predict_action_chunk(pre(obs))
+    assert chunk.shape == (1, 1, schema.ACTION_DIM)
+
+    # the eval env's layout: depth (B, H, W, 1), calibration (B, 9)
+    env_obs = dict(pre(obs))
+    for cam in schema.CAMERAS:
+        env_obs[schema.depth_key(cam)] = env_obs[schema.depth_key(cam)].permute(0, 2, 3, 1)
+    torch.testing.assert_close(policy.select_action(env_obs), policy.select_action(pre(obs)))
+
+
+def test_save_load_round_trip(dataset, tmp_path):
+    cfg, policy, pre, post = build(dataset)
+    policy.train()
+    loss, _ = policy.forward(pre(first_batch(dataset)))
+    loss.backward()
+    torch.optim.SGD(policy.parameters(), lr=0.1).step()  # move away from the init
+    policy.eval()
+    batch = pre(first_batch(dataset))
+    before = policy.select_action(batch)
+    policy.save_pretrained(tmp_path)
+    pre.save_pretrained(tmp_path)
+    post.save_pretrained(tmp_path)
+    assert (tmp_path / "model.safetensors").exists() and (tmp_path / "config.json").exists()
+    loaded = PerAct3DPolicy.from_pretrained(tmp_path)
+    assert isinstance(loaded.config, PerAct3DConfig) and loaded.config.voxel_size == 40
+    for (k, a), (_, b) in zip(policy.state_dict().items(), loaded.state_dict().items(), strict=True):
+        assert torch.equal(a, b), k
+    pre2, post2 = make_pre_post_processors(loaded.config, pretrained_path=str(tmp_path))
+    after = loaded.select_action(pre2(first_batch(dataset)))
+    torch.testing.assert_close(before, after, rtol=0, atol=0)
+
+
+def test_errors_name_the_key(dataset):
+    cfg, policy, pre, post = build(dataset)
+    policy.eval()
+    good = pre(first_batch(dataset, 2))
+
+    bad = dict(good)
+    del bad[schema.depth_key("wrist")]
+    with pytest.raises(KeyError, match="observation.images.wrist_depth"):
+        policy.select_action(bad)
+    bad = dict(good)
+    bad[schema.depth_key("front")] = bad[schema.depth_key("front")][..., :64]
+    with pytest.raises(ValueError, match="observation.images.front_depth.*same size"):
+        policy.select_action(bad)
+    bad = dict(good)
+    bad[schema.intrinsics_key("left_shoulder")] = torch.zeros(2, 8)
+    with pytest.raises(ValueError, match="observation.left_shoulder_intrinsics"):
+        policy.select_action(bad)
+    bad = dict(good)
+    bad[schema.extrinsics_key("front")] = torch.zeros(2, 3, 4)
+    with pytest.raises(ValueError, match="observation.front_extrinsics"):
+        policy.select_action(bad)
+    bad = dict(good)
+    del bad["task"]
+    with pytest.raises(KeyError, match="task"):
+        policy.select_action(bad)
+    bad = dict(good)
+    bad[schema.depth_key("front")] = bad[schema.depth_key("front")] * 1000.0
+    with pytest.raises(ValueError, match="depth_output_unit=m"):
+        policy.select_action(bad)
+    policy.train()
+    bad = dict(good)
+    del bad[schema.ACTION_KEY]
+    with pytest.raises(KeyError, match="action"):
+        policy.forward(bad)
+
+
+def test_millimetre_stats_and_missing_features_are_refused(dataset):
+    stats = {k: dict(v) for k, v in dataset.meta.stats.items()}
+    stats[schema.depth_key("front")]["mean"] = np.asarray(stats[schema.depth_key("front")]["mean"]) * 1000
+    cfg = PerAct3DConfig(**SMALL)
+    with pytest.raises(ValueError, match="depth_output_unit=m"):
+        PerAct3DPolicy(cfg, dataset_stats=stats)
+    features = {k: v for k, v in dataset.meta.features.items() if k != schema.extrinsics_key("wrist")}
+    from lerobot.utils.feature_utils import dataset_to_policy_features
+
+    cfg = PerAct3DConfig(**SMALL)
+    cfg.input_features = {k: f for k, f in dataset_to_policy_features(features).items() if k != schema.ACTION_KEY}
+    with pytest.raises(ValueError, match="observation.wrist_extrinsics"):
+        cfg.validate_features()
