@@ -197,32 +197,37 @@ class PerAct3DNetwork(nn.Module):
             z = layer(z)
 
         # ---- decoder, coarse: every patch ----
-        if hidden is None:
-            content = self.empty_token.expand(b, self.num_patches, d)
-        else:
-            content = torch.where(hidden[..., None], self.mask_token, self.empty_token)  # (B, P^3, d)
-        content = content.index_put((s, pid), tok)  # visible patches carry their own token
-        q = content + self.patch_pos  # (B, P^3, d)
+        # A query is q = pos + content, content one of: empty token, mask token, a visible patch's own token.
+        # Every map of q used for all patches is linear, so it splits into a batch-independent map of the
+        # positions plus a small table of mapped contents: the (B, P^3, d) query tensor is never built.
+        n = self.num_patches
+        table = torch.cat([self.empty_token[None], self.mask_token[None], tok], 0)  # (2 + Nv, d) contents
+        kind = hidden.long() if hidden is not None else torch.zeros(b, n, dtype=torch.long, device=dev)
+        kind = kind.index_put((s, pid), torch.arange(rows.numel(), device=dev) + 2)  # (B, P^3) row of table
         k, v = self.dec_kv(self.dec_norm_kv(z)).chunk(2, -1)  # (B, L_lat, dh) each
-        attn = torch.softmax(self.dec_q(q) @ k.transpose(1, 2) * k.shape[-1] ** -0.5, -1)  # (B, P^3, L_lat)
+        qp = self.dec_q(table)[kind] + self.dec_q(self.patch_pos)  # (B, P^3, dh) = dec_q(q)
+        attn = torch.softmax(qp @ k.transpose(1, 2) * k.shape[-1] ** -0.5, -1)  # (B, P^3, L_lat)
         vo = v @ self.dec_out.weight.T  # (B, L_lat, d): values already mapped to the query space
         lang_pool = (lang * lang_mask[..., None]).sum(1) / lang_mask.sum(1, keepdim=True).clamp(min=1)  # (B, d)
         pooled = torch.cat([z.mean(1), z.amax(1), prop[:, 0], lang_pool], -1)  # (B, 2 dl + 2 d)
-        # coarse = head(q + attn @ vo + out_bias) + q . dynamic(pooled), without the (B, P^3, d) attention output
+        # coarse = head(q + attn @ vo + out_bias) + q . dynamic(pooled)
         w_head = self.coarse_head.weight  # (2, d)
-        coarse = self.coarse_head(q) + attn @ (vo @ w_head.T) + self.dec_out.bias @ w_head.T  # (B, P^3, 2)
-        coarse = coarse + q @ self.coarse_dynamic(pooled).reshape(b, d, 2) * d**-0.5
+        w_dyn = self.coarse_dynamic(pooled).reshape(b, d, 2) * d**-0.5  # (B, d, 2) per-sample scorer
+        dyn_table = (table @ w_dyn).gather(1, kind[..., None].expand(-1, -1, 2))  # (B, P^3, 2)
+        coarse = (F.linear(table, w_head)[kind] + self.coarse_head(self.patch_pos)  # head(q)
+                  + attn @ (vo @ w_head.T) + self.dec_out.bias @ w_head.T  # head(attention output)
+                  + dyn_table + self.patch_pos @ w_dyn)  # (B, P^3, 2)
 
         def fine(rs: Tensor, ps: Tensor) -> Tensor:
             """Decoded + refined features (R, d) of patches ps of samples rs (rows sorted by sample)."""
             sl, _, r_max = _pack(rs, b)
             a = torch.zeros(b, r_max, attn.shape[-1], device=dev, dtype=attn.dtype)
             a[rs, sl] = attn[rs, ps]
-            y = q[rs, ps] + (a @ vo)[rs, sl] + self.dec_out.bias  # (R, d)
+            y = table[kind[rs, ps]] + self.patch_pos[ps] + (a @ vo)[rs, sl] + self.dec_out.bias  # (R, d)
             return self.fine_norm(y + self.fine_mlp(y))
 
         if offset_patch is None:  # every patch: exact argmax over all voxels at inference
-            y = q + attn @ vo + self.dec_out.bias  # (B, P^3, d)
+            y = table[kind] + self.patch_pos + attn @ vo + self.dec_out.bias  # (B, P^3, d)
             offsets = self.offset_head(self.fine_norm(y + self.fine_mlp(y)))  # (B, P^3, p^3)
         else:
             offsets = self.offset_head(fine(torch.arange(b, device=dev), offset_patch))  # (B, p^3)

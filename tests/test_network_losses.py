@@ -135,3 +135,49 @@ def test_tiny_model_overfits_and_uses_language():
     err_voxels = ((action[:, :3] - batch[schema.ACTION_KEY][:, :3]) / voxel).norm(dim=-1)
     assert (err_voxels < 2).all(), (err_voxels, info)
     assert torch.equal(action[:, 7:], batch[schema.ACTION_KEY][:, 7:])
+
+
+def test_row_decoding_matches_all_patch_decoding():
+    """The training path (fine head at chosen rows) and the inference path (every patch) agree."""
+    torch.manual_seed(0)
+    cfg = NetworkConfig(grid=20, patch=5, token_dim=32, num_latents=8, latent_dim=32, self_attn_layers=1,
+                        self_heads=2, self_dim_head=16, decoder_dim_head=16, head_hidden_dim=32)
+    net = PerAct3DNetwork(cfg).eval()
+    vox = Voxelizer((0, 0, 0, 1, 1, 1), 20, 5)(torch.rand(2, 400, 3), torch.rand(2, 400, 3) * 2 - 1)
+    hidden = torch.rand(2, 64) < 0.5
+    visible = ~hidden[vox.patch_sample, vox.patch_id]
+    args = (vox.patch_features, vox.patch_sample, vox.patch_id, visible, hidden, torch.randn(2, 4), ["a b", "c"])
+    target = torch.tensor([vox.patch_id[0].item(), 7])  # an occupied patch and (likely) an empty one
+    with torch.no_grad():
+        rows = net(*args, offset_patch=target, occupancy=True, recon_rows=torch.arange(vox.patch_id.numel()))
+        full = net(*args)
+    torch.testing.assert_close(rows.translation_offset, full.translation_offset[torch.arange(2), target])
+    torch.testing.assert_close(rows.translation_patch, full.translation_patch)
+
+
+def test_coarse_outputs_equal_the_naive_decoder():
+    """The factorized coarse path equals head(q + attention(q)) + q . dynamic, with q built explicitly."""
+    torch.manual_seed(0)
+    cfg = NetworkConfig(grid=20, patch=5, token_dim=32, num_latents=8, latent_dim=32, self_attn_layers=1,
+                        self_heads=2, self_dim_head=16, decoder_dim_head=16, head_hidden_dim=32)
+    net = PerAct3DNetwork(cfg).eval()
+    vox = Voxelizer((0, 0, 0, 1, 1, 1), 20, 5)(torch.rand(2, 400, 3), torch.rand(2, 400, 3) * 2 - 1)
+    hidden = torch.rand(2, 64) < 0.5
+    visible = ~hidden[vox.patch_sample, vox.patch_id]
+    seen = {}
+    net.layers[-1].register_forward_hook(lambda m, i, o: seen.__setitem__("z", o))
+    net.patch_embed.register_forward_hook(lambda m, i, o: seen.__setitem__("tok", o))
+    net.coarse_dynamic.register_forward_hook(lambda m, i, o: seen.__setitem__("dyn", o))
+    with torch.no_grad():
+        out = net(vox.patch_features, vox.patch_sample, vox.patch_id, visible, hidden, torch.randn(2, 4),
+                  ["a b", "c"], occupancy=True)
+        content = torch.where(hidden[..., None], net.mask_token, net.empty_token)
+        rows = visible.nonzero().flatten()
+        content[vox.patch_sample[rows], vox.patch_id[rows]] = seen["tok"]
+        q = content + net.patch_pos  # (B, P^3, d)
+        k, v = net.dec_kv(net.dec_norm_kv(seen["z"])).chunk(2, -1)
+        attn = torch.softmax(net.dec_q(q) @ k.transpose(1, 2) / k.shape[-1] ** 0.5, -1)
+        y = q + net.dec_out(attn @ v)
+        naive = net.coarse_head(y) + q @ seen["dyn"].reshape(2, 32, 2) / 32**0.5
+    torch.testing.assert_close(out.translation_patch, naive[..., 0], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(out.occupancy_patch, naive[..., 1], atol=1e-5, rtol=1e-5)
