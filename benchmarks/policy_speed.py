@@ -2,6 +2,8 @@
 
 Prints: training step (forward + backward + AdamW) at batch 8, select_action at batch 1, voxelizer points/s,
 and the process's peak resident memory. Uses the synthetic 4-camera scene of the tests (65,536 points/frame).
+On a 2-core machine where another job holds a core, use --threads 1: two OpenMP threads competing with it
+for one core run ~10-40x slower, which measures the contention, not the policy.
 """
 
 from __future__ import annotations

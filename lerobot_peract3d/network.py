@@ -9,7 +9,10 @@ Same objectives and 100^3 output resolution as PerAct, different compute:
   is the patch's own input token if it was visible, a learned `mask_token` if it was masked, and a learned
   `empty_token` if it was visible but empty. The queries cross-attend to the latents (1 head).
   Outputs are hierarchical, which is what makes a 10^6-voxel output affordable on a CPU:
-  * coarse, for every patch: one translation logit and one occupancy logit (linear in the decoded query);
+  * coarse, for every patch: one translation logit and one occupancy logit, linear in the decoded query,
+    plus a per-sample linear scorer of the query built from the pooled latents and instruction (so the
+    instruction can pick patches directly). Being linear, these are computed from a position table and a
+    content table without ever building the (B, 8000, d) query tensor;
   * fine, only for the patches that need it: an MLP on the decoded query, then per-voxel heads with 125
     translation-offset logits, 125 occupancy logits and 125 x 3 RGB values (MAE-style light linear heads).
   Translation log p(voxel) = log_softmax over patches + log_softmax over the patch's 125 offsets: a proper

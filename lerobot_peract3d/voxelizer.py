@@ -6,8 +6,8 @@ The network then cuts the grid into 5^3 patches. Two choices keep this cheap on 
 
 - voxel ids are *patch-major* (id = patch * p^3 + offset inside the patch), so a (B, P^3, p^3) view of any
   per-voxel tensor is already the patch layout: no 100^3 permute is ever done;
-- only occupied voxels and occupied patches are materialized (~1.5% / ~11% of the grid on real scenes); the
-  dense 10-channel grid exists only on request (`VoxelBatch.dense`, for tests and pictures).
+- only occupied patches are materialized (~11% of them on real RLBench scenes); the dense 10-channel grid
+  exists only on request (`VoxelBatch.dense`, for tests and pictures).
 
 The scatter-mean is a scatter-add of features and counts into the occupied patches, then a divide.
 """

@@ -181,3 +181,17 @@ def test_coarse_outputs_equal_the_naive_decoder():
         naive = net.coarse_head(y) + q @ seen["dyn"].reshape(2, 32, 2) / 32**0.5
     torch.testing.assert_close(out.translation_patch, naive[..., 0], atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(out.occupancy_patch, naive[..., 1], atol=1e-5, rtol=1e-5)
+
+
+def test_seeded_training_forward_is_deterministic():
+    """Augmentation and masking draw from torch's global RNG, which LeRobot seeds: same seed, same loss."""
+    policy = tiny_policy()
+    policy.train()
+    batch = to_policy_batch([frame(seed=0), frame(seed=1)])
+    torch.manual_seed(5)
+    a = policy(batch)[0]
+    torch.manual_seed(5)
+    b = policy(batch)[0]
+    torch.manual_seed(6)
+    c = policy(batch)[0]
+    assert torch.equal(a, b) and not torch.equal(a, c)
