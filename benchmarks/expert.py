@@ -52,7 +52,7 @@ def main() -> None:
     args = ap.parse_args()
     world = CabinetWorld(draw_episode(0))
     bare, with_cams = step_times(world)
-    rows, episode_s, keyframe_counts = [], [], []
+    episode_s, keyframe_counts = [], []
     jobs = [(c, d, s) for c in args.conditions for d in DRAWERS for s in range(args.seeds)]
     results: dict[tuple[str, str], list[tuple[bool, bool]]] = {}
     for cond, drawer, seed in tqdm(jobs, desc="expert episodes"):
@@ -68,7 +68,7 @@ def main() -> None:
                                     "replay": ok_replay, "keyframes": len(demo.keyframes),
                                     "seconds": round(episode_s[-1], 2)}) + "\n")
     world.close()
-    print(f"\n| condition | drawer | expert success | keyframe replay success |\n|---|---|---|---|")
+    print("\n| condition | drawer | expert success | keyframe replay success |\n|---|---|---|---|")
     for (cond, drawer), r in results.items():
         e = sum(a for a, _ in r)
         k = sum(b for _, b in r)

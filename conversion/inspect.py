@@ -16,8 +16,6 @@ import numpy as np
 
 def fused_cloud(item: dict, bounds) -> tuple[np.ndarray, np.ndarray]:
     """(N, 3) world points and (N, 3) colours in [0, 1] from every camera, cropped to `bounds`."""
-    import torch
-
     from lerobot_peract3d import schema
     from lerobot_peract3d.geometry import depth_to_world_points, valid_depth_mask
 

@@ -23,11 +23,13 @@ import numpy as np
 from tqdm import tqdm
 
 from lerobot_peract3d import schema
+from lerobot_peract3d.keyframes import next_keyframe_index
 
 METADATA_FILE = "meta/peract3d.json"  # our schema's name, version, workspace bounds, condition names
 SCHEMA_NAME = "peract3d-drawer"
 SCHEMA_VERSION = 1
 MAX_ATTEMPTS_PER_EPISODE = 5
+EPISODE_LABELS = ("episode.seed", "episode.condition", "episode.drawer")  # condition/drawer as schema indices
 
 
 class RecordError(ValueError):
@@ -100,8 +102,6 @@ def dataset_features(use_videos: bool) -> dict:
     return feats
 
 
-EPISODE_LABELS = ("episode.seed", "episode.condition", "episode.drawer")  # condition/drawer as schema indices
-
 
 def write_metadata(root: Path, use_videos: bool) -> None:
     meta = {"schema": SCHEMA_NAME, "version": SCHEMA_VERSION, "workspace_bounds": list(schema.WORKSPACE_BOUNDS),
@@ -129,8 +129,6 @@ def demo_frames(demo) -> list[dict]:
     actions = demo.frame_actions()
     is_kf = np.zeros(demo.num_frames, np.int64)
     is_kf[demo.keyframes] = 1
-    from lerobot_peract3d.keyframes import next_keyframe_index
-
     nxt = next_keyframe_index(demo.num_frames, demo.keyframes)
     labels = {"episode.seed": demo.episode.seed, "episode.condition": schema.CONDITIONS.index(demo.episode.condition),
               "episode.drawer": schema.DRAWERS.index(demo.episode.drawer)}

@@ -57,17 +57,7 @@ class PerAct3DPolicy(PreTrainedPolicy):
                     raise _depth_error(schema.depth_key(cam))
         self.voxelizer = Voxelizer(config.scene_bounds, config.voxel_size, config.patch_size)
         self.codec = ActionCodec(config.scene_bounds, config.voxel_size, config.rotation_resolution_deg)
-        self.model = PerAct3DNetwork(NetworkConfig(
-            grid=config.voxel_size, patch=config.patch_size, token_dim=config.token_dim,
-            num_latents=config.num_latents, latent_dim=config.latent_dim, cross_heads=config.cross_heads,
-            cross_dim_head=config.cross_dim_head, self_attn_layers=config.self_attn_layers,
-            self_heads=config.self_heads, self_dim_head=config.self_dim_head,
-            decoder_dim_head=config.decoder_dim_head, decoder_ff_mult=config.decoder_ff_mult,
-            input_dropout=config.input_dropout, attn_dropout=config.attn_dropout,
-            rotation_bins=self.codec.num_rotation_bins, proprio_dim=4,
-            text_vocab_size=config.text_vocab_size, text_max_len=config.text_max_len,
-            head_hidden_dim=config.head_hidden_dim,
-        ))
+        self.model = PerAct3DNetwork(NetworkConfig.from_policy_config(config, self.codec.num_rotation_bins))
         self.aug_params = AugmentationParams(config.aug_translation_m, config.aug_yaw_deg,
                                              config.aug_yaw_step_deg, config.aug_max_tries)
 

@@ -29,7 +29,7 @@ Sizes: B batch, V occupied patches in the batch, N visible tokens per sample (pa
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import torch
 import torch.nn.functional as F
@@ -41,25 +41,35 @@ from lerobot_peract3d.voxelizer import NUM_FEATURES
 
 @dataclass
 class NetworkConfig:
-    grid: int = 100
-    patch: int = 5
-    token_dim: int = 64
-    num_latents: int = 64
-    latent_dim: int = 64
-    cross_heads: int = 1
-    cross_dim_head: int = 64
-    self_attn_layers: int = 6
-    self_heads: int = 8
-    self_dim_head: int = 64
-    decoder_dim_head: int = 32
-    decoder_ff_mult: int = 2
-    input_dropout: float = 0.1
-    attn_dropout: float = 0.1
-    rotation_bins: int = 72
-    proprio_dim: int = 4
-    text_vocab_size: int = 4096
-    text_max_len: int = 16
-    head_hidden_dim: int = 256
+    """The network's sizes. Their defaults live in one place, PerAct3DConfig: build this with `from_policy_config`."""
+
+    grid: int
+    patch: int
+    token_dim: int
+    num_latents: int
+    latent_dim: int
+    cross_heads: int
+    cross_dim_head: int
+    self_attn_layers: int
+    self_heads: int
+    self_dim_head: int
+    decoder_dim_head: int
+    decoder_ff_mult: int
+    input_dropout: float
+    attn_dropout: float
+    rotation_bins: int
+    proprio_dim: int
+    text_vocab_size: int
+    text_max_len: int
+    head_hidden_dim: int
+
+    @classmethod
+    def from_policy_config(cls, config, rotation_bins: int, proprio_dim: int = 4) -> "NetworkConfig":
+        """Sizes from a PerAct3DConfig (the policy config names the grid and patch `voxel_size`, `patch_size`)."""
+        shared = {f.name: getattr(config, f.name) for f in fields(cls)
+                  if f.name not in ("grid", "patch", "rotation_bins", "proprio_dim")}
+        return cls(grid=config.voxel_size, patch=config.patch_size, rotation_bins=rotation_bins,
+                   proprio_dim=proprio_dim, **shared)
 
 
 @dataclass

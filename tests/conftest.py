@@ -14,3 +14,14 @@ def world():
     w = CabinetWorld(draw_episode(0))
     yield w
     w.close()
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """One intra-op thread: on a 2-core machine shared with other jobs, 2 OpenMP threads can run 40x slower."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

@@ -17,32 +17,19 @@ from lerobot_peract3d.losses import (  # noqa: E402
     suggest_occupancy_weights, translation_loss, weighted_bce, rgb_loss,
 )
 from lerobot_peract3d.modeling_peract3d import PerAct3DPolicy  # noqa: E402
-from lerobot_peract3d.network import NetworkConfig, PerAct3DNetwork  # noqa: E402
+from lerobot_peract3d.network import PerAct3DNetwork  # noqa: E402
 from lerobot_peract3d.text import tokenize  # noqa: E402
 from lerobot_peract3d.voxelizer import Voxelizer  # noqa: E402
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """One intra-op thread: on a 2-core machine shared with other jobs, 2 OpenMP threads can run 40x slower."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-TINY = dict(device="cpu", voxel_size=40, patch_size=5, num_latents=16, latent_dim=32, token_dim=32,
-            self_attn_layers=2, self_heads=4, self_dim_head=16, cross_dim_head=32, decoder_dim_head=16,
-            head_hidden_dim=64)
+from tiny_configs import TINY_POLICY, tiny_network_config  # noqa: E402
 
 
 def tiny_policy(**kw) -> PerAct3DPolicy:
     torch.manual_seed(0)
-    return PerAct3DPolicy(PerAct3DConfig(**{**TINY, **kw}))
+    return PerAct3DPolicy(PerAct3DConfig(**{**TINY_POLICY, **kw}))
 
 
 def test_network_shapes():
-    cfg = NetworkConfig(grid=20, patch=5, token_dim=32, num_latents=8, latent_dim=32, self_attn_layers=1,
-                        self_heads=2, self_dim_head=16, decoder_dim_head=16, head_hidden_dim=32)
+    cfg = tiny_network_config()
     net = PerAct3DNetwork(cfg)
     vox = Voxelizer((0, 0, 0, 1, 1, 1), 20, 5)(torch.rand(3, 300, 3), torch.rand(3, 300, 3) * 2 - 1)
     v = vox.patch_id.numel()
@@ -140,8 +127,7 @@ def test_tiny_model_overfits_and_uses_language():
 def test_row_decoding_matches_all_patch_decoding():
     """The training path (fine head at chosen rows) and the inference path (every patch) agree."""
     torch.manual_seed(0)
-    cfg = NetworkConfig(grid=20, patch=5, token_dim=32, num_latents=8, latent_dim=32, self_attn_layers=1,
-                        self_heads=2, self_dim_head=16, decoder_dim_head=16, head_hidden_dim=32)
+    cfg = tiny_network_config()
     net = PerAct3DNetwork(cfg).eval()
     vox = Voxelizer((0, 0, 0, 1, 1, 1), 20, 5)(torch.rand(2, 400, 3), torch.rand(2, 400, 3) * 2 - 1)
     hidden = torch.rand(2, 64) < 0.5
@@ -158,8 +144,7 @@ def test_row_decoding_matches_all_patch_decoding():
 def test_coarse_outputs_equal_the_naive_decoder():
     """The factorized coarse path equals head(q + attention(q)) + q . dynamic, with q built explicitly."""
     torch.manual_seed(0)
-    cfg = NetworkConfig(grid=20, patch=5, token_dim=32, num_latents=8, latent_dim=32, self_attn_layers=1,
-                        self_heads=2, self_dim_head=16, decoder_dim_head=16, head_hidden_dim=32)
+    cfg = tiny_network_config()
     net = PerAct3DNetwork(cfg).eval()
     vox = Voxelizer((0, 0, 0, 1, 1, 1), 20, 5)(torch.rand(2, 400, 3), torch.rand(2, 400, 3) * 2 - 1)
     hidden = torch.rand(2, 64) < 0.5

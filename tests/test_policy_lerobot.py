@@ -17,19 +17,7 @@ from lerobot.policies.factory import make_policy, make_pre_post_processors  # no
 from lerobot_peract3d import schema  # noqa: E402
 from lerobot_peract3d.configuration_peract3d import PerAct3DConfig  # noqa: E402
 from lerobot_peract3d.modeling_peract3d import PerAct3DPolicy  # noqa: E402
-
-SMALL = dict(device="cpu", voxel_size=40, patch_size=5, num_latents=16, latent_dim=32, token_dim=32,
-             self_attn_layers=2, self_heads=4, self_dim_head=16, cross_dim_head=32, decoder_dim_head=16,
-             head_hidden_dim=64)
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """One intra-op thread: on a 2-core machine shared with other jobs, 2 OpenMP threads can run 40x slower."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+from tiny_configs import TINY_POLICY  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +40,7 @@ def first_batch(ds, n=4):
 
 
 def build(ds, **kw):
-    cfg = PerAct3DConfig(**{**SMALL, **kw})
+    cfg = PerAct3DConfig(**{**TINY_POLICY, **kw})
     torch.manual_seed(0)
     policy = make_policy(cfg, ds_meta=ds.meta)
     pre, post = make_pre_post_processors(cfg, dataset_stats=ds.meta.stats)
@@ -160,13 +148,13 @@ def test_errors_name_the_key(dataset):
 def test_millimetre_stats_and_missing_features_are_refused(dataset):
     stats = {k: dict(v) for k, v in dataset.meta.stats.items()}
     stats[schema.depth_key("front")]["mean"] = np.asarray(stats[schema.depth_key("front")]["mean"]) * 1000
-    cfg = PerAct3DConfig(**SMALL)
+    cfg = PerAct3DConfig(**TINY_POLICY)
     with pytest.raises(ValueError, match="depth_output_unit=m"):
         PerAct3DPolicy(cfg, dataset_stats=stats)
     features = {k: v for k, v in dataset.meta.features.items() if k != schema.extrinsics_key("wrist")}
     from lerobot.utils.feature_utils import dataset_to_policy_features
 
-    cfg = PerAct3DConfig(**SMALL)
+    cfg = PerAct3DConfig(**TINY_POLICY)
     cfg.input_features = {k: f for k, f in dataset_to_policy_features(features).items() if k != schema.ACTION_KEY}
     with pytest.raises(ValueError, match="observation.wrist_extrinsics"):
         cfg.validate_features()

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import os
 import tempfile
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -97,7 +97,7 @@ def cabinet_xml(spec: CabinetSpec, textures_dir: str) -> str:
     """MJCF text of the cabinet in robosuite's object layout (body "object", the three sites)."""
     w, d, t = spec.width, spec.depth, spec.wall
     hw, hd, ht = w / 2, d / 2, spec.height / 2
-    frame_mat_attr = (f'texture="frame_tex" texrepeat="2 2"' if spec.frame_texture else "")
+    frame_mat_attr = 'texture="frame_tex" texrepeat="2 2"' if spec.frame_texture else ""
     assets = []
     if spec.frame_texture:
         assets.append(f'<texture name="frame_tex" type="cube" file="{os.path.join(textures_dir, spec.frame_texture)}"/>')

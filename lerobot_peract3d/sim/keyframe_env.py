@@ -17,6 +17,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from lerobot_peract3d import schema
+from lerobot_peract3d.sim.cameras import render_cameras
 from lerobot_peract3d.sim.motion import GRIPPER_CLOSE, GRIPPER_OPEN, move_to, set_gripper
 from lerobot_peract3d.sim.world import CabinetWorld, draw_episode
 
@@ -116,8 +117,6 @@ class DrawerKeyframeEnv(gym.Env):
         return self._observation(), float(success), success, truncated, info
 
     def render(self):
-        from lerobot_peract3d.sim.cameras import render_cameras
-
         s = self.render_size
         return render_cameras(self.world.sim, s, s, (RENDER_CAMERA,))[RENDER_CAMERA].rgb
 

@@ -136,9 +136,6 @@ class CabinetWorld(ManipulationEnv):
         self.episode = episode
         return self.reset()
 
-    def close(self):
-        super().close()
-
     def drawer_opening(self, drawer: str) -> float:
         return float(self.sim.data.qpos[self.slide_qpos_addr[drawer]])
 

@@ -1,0 +1,15 @@
+"""Small model sizes shared by the policy tests, so they train in seconds on 2 cores."""
+
+from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
+from lerobot_peract3d.network import NetworkConfig
+
+TINY_POLICY = dict(device="cpu", voxel_size=40, patch_size=5, num_latents=16, latent_dim=32, token_dim=32,
+                   self_attn_layers=2, self_heads=4, self_dim_head=16, cross_dim_head=32, decoder_dim_head=16,
+                   head_hidden_dim=64)
+
+
+def tiny_network_config() -> NetworkConfig:
+    """A 20^3 grid (64 patches) network for the network-level tests."""
+    cfg = PerAct3DConfig(device="cpu", voxel_size=20, patch_size=5, token_dim=32, num_latents=8, latent_dim=32,
+                         self_attn_layers=1, self_heads=2, self_dim_head=16, decoder_dim_head=16, head_hidden_dim=32)
+    return NetworkConfig.from_policy_config(cfg, rotation_bins=72)
