@@ -16,6 +16,19 @@ def world():
     w.close()
 
 
+@pytest.fixture(scope="session")
+def recorded_dataset(tmp_path_factory):
+    """A small real dataset, recorded once per test session by `conversion.record` (2 expert demos)."""
+    from conversion import record
+    from tiny_configs import RECORDED_REPO, RECORDED_SEEDS
+
+    root = tmp_path_factory.mktemp("recorded") / "open_drawer"
+    argv = ["--repo-id", RECORDED_REPO, "--root", str(root), "--episodes", str(len(RECORDED_SEEDS)),
+            "--seed", str(RECORDED_SEEDS[0])]
+    assert record.main(argv) == 0
+    return root
+
+
 @pytest.fixture(autouse=True)
 def _one_thread():
     """One intra-op thread: on a 2-core machine shared with other jobs, 2 OpenMP threads can run 40x slower."""

@@ -15,18 +15,18 @@ from conversion import record
 from lerobot_peract3d import schema
 from lerobot_peract3d.geometry import depth_to_world_points, valid_depth_mask
 
-REPO = "local/test_record"
+from tiny_configs import RECORDED_REPO, RECORDED_SEEDS  # noqa: E402
+
+REPO = RECORDED_REPO
 
 
 def _args(root, *extra):
     return ["--repo-id", REPO, "--root", str(root), *extra]
 
 
-@pytest.fixture(scope="module")
-def recorded(tmp_path_factory):
-    root = tmp_path_factory.mktemp("ds") / "open_drawer"
-    assert record.main(_args(root, "--episodes", "1", "--seed", "3")) == 0
-    return root
+@pytest.fixture
+def recorded(recorded_dataset):
+    return recorded_dataset
 
 
 def _points(depth_hw1, K, T):
@@ -41,13 +41,13 @@ def test_read_back_matches_live_simulation(recorded, world):
     from lerobot_peract3d.sim.world import draw_episode
 
     ds = LeRobotDataset(REPO, root=recorded, depth_output_unit="m")
-    assert ds.meta.total_episodes == 1 and ds.num_frames > 100
+    assert ds.meta.total_episodes == len(RECORDED_SEEDS) and ds.num_frames > 200
     meta = json.loads((recorded / record.METADATA_FILE).read_text())
     assert meta["workspace_bounds"] == list(schema.WORKSPACE_BOUNDS)
     item = ds[0]
     assert item["task"].startswith("open the ")
     seed = int(item["episode.seed"])
-    assert seed == 3
+    assert seed == RECORDED_SEEDS[0]
     world.reset_episode(draw_episode(seed, "open_drawer", schema.DRAWERS[int(item["episode.drawer"])]))
     live = world.render_frames()
     for cam in schema.CAMERAS:
@@ -72,11 +72,16 @@ def test_actions_point_at_the_next_keyframe(recorded):
     action = np.stack(cols[schema.ACTION_KEY])
     nxt = np.stack(cols[schema.NEXT_KEYFRAME_KEY]).reshape(-1)
     is_kf = np.stack(cols[schema.IS_KEYFRAME_KEY]).reshape(-1)
-    kf = np.flatnonzero(is_kf)
-    assert 4 <= len(kf) <= schema.MAX_KEYFRAMES
-    for t in range(0, len(state), 7):
-        np.testing.assert_allclose(action[t, :7], state[nxt[t], :7], atol=1e-6)
-        assert nxt[t] > t or t >= kf[-1]
+    episode = np.stack(cols["episode_index"]).reshape(-1)
+    frame = np.stack(cols["frame_index"]).reshape(-1)
+    for e in np.unique(episode):
+        rows = np.flatnonzero(episode == e)  # next_index counts frames within the episode
+        kf = frame[rows][is_kf[rows] == 1]
+        assert 4 <= len(kf) <= schema.MAX_KEYFRAMES
+        for t in rows[::7]:
+            target = rows[0] + nxt[t]
+            np.testing.assert_allclose(action[t, :7], state[target, :7], atol=1e-6)
+            assert nxt[t] > frame[t] or frame[t] >= kf[-1]
     assert set(np.unique(action[:, 7])) <= {0.0, 1.0}
 
 

@@ -1,7 +1,10 @@
-"""Small model sizes shared by the policy tests, so they train in seconds on 2 cores."""
+"""Small sizes shared by the tests, so they run in minutes on 2 cores: model configs and the recorded dataset."""
 
 from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
 from lerobot_peract3d.network import NetworkConfig
+
+RECORDED_REPO = "local/test_recorded"
+RECORDED_SEEDS = (8, 9)  # a middle-drawer and a top-drawer episode of open_drawer (conftest.recorded_dataset)
 
 TINY_POLICY = dict(device="cpu", voxel_size=40, patch_size=5, num_latents=16, latent_dim=32, token_dim=32,
                    self_attn_layers=2, self_heads=4, self_dim_head=16, cross_dim_head=32, decoder_dim_head=16,
