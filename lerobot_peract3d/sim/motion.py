@@ -11,13 +11,15 @@ from collections.abc import Callable
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
+from lerobot_peract3d.keyframes import STOP_VELOCITY
+
 OSC_POS_SCALE = 0.05  # metres per unit of OSC input (robosuite BASIC controller's output_max)
 OSC_ROT_SCALE = 0.5  # radians per unit of OSC input
-MAX_SPEED_M = 0.012  # path speed per control step (0.24 m/s at 20 Hz)
+MAX_SPEED_M = 0.02  # path speed per control step (0.4 m/s at 20 Hz)
 MAX_TURN_RAD = np.deg2rad(4.0)  # path turn rate per control step
 POS_TOL_M = 0.006
 ROT_TOL_RAD = np.deg2rad(4.0)
-SETTLE_JOINT_VEL = 0.05  # rad/s: below this on every joint the arm counts as at rest
+SETTLE_JOINT_VEL = STOP_VELOCITY  # at rest by the same rule that finds keyframes, so each settle is a stop
 GRIPPER_OPEN, GRIPPER_CLOSE = -1.0, 1.0  # robosuite's gripper command
 
 StepHook = Callable[[np.ndarray], None]  # called before each control step with the command about to be sent
@@ -39,7 +41,7 @@ def step(world, command: np.ndarray, on_step: StepHook | None) -> None:
 
 
 def move_to(world, target_pos, target_rot: Rotation, gripper: float, on_step: StepHook | None = None,
-            max_steps: int = 150, settle_steps: int = 6) -> bool:
+            max_steps: int = 150, settle_steps: int = 3) -> bool:
     """Follow a straight, slerped path to the target pose, then hold it until the arm is at rest.
 
     Returns whether the pose was reached within tolerance. The final `settle_steps` hold gives PerAct's
