@@ -1,0 +1,103 @@
+"""The Table I training configs (configs/*.json) through LeRobot's own parser, and `lerobot-train` resuming a run.
+
+The config test is cheap (draccus parsing and TrainPipelineConfig.validate, no training). The resume test runs
+the real `lerobot-train` CLI three times with a tiny policy on the session's recorded dataset (~30 s): a
+straight 4-step run and a 2-step run resumed to 4 steps must end with identical weights and optimizer state.
+That test switches off the policy's randomness (augmentation, masking, dropout): LeRobot restores the RNG state
+and then builds the DataLoader iterator, which draws a seed from torch's global RNG, so a resumed run's random
+stream is shifted by one draw (measured: resumed weights differ from the straight run's when augmenting).
+"""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import draccus
+import pytest
+from safetensors.torch import load_file
+
+from lerobot.configs.train import TrainPipelineConfig
+
+import lerobot_peract3d.configuration_peract3d  # noqa: F401  (registers the "peract3d" policy type)
+from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
+
+sys.path.insert(0, str(Path(__file__).parent))
+from tiny_configs import RECORDED_REPO, TINY_POLICY  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+CONFIGS = {"peract_baseline": "none", "full_reconstruction": "full", "masked_reconstruction": "masked"}
+LEROBOT_TRAIN = Path(sys.executable).with_name("lerobot-train")
+
+
+def parse(path: Path, args=()) -> TrainPipelineConfig:
+    with draccus.config_type("json"):
+        return draccus.parse(TrainPipelineConfig, str(path), args=list(args))
+
+
+def test_table1_configs_parse_and_share_hyperparameters():
+    assert sorted(p.stem for p in (REPO / "configs").glob("*.json")) == sorted(CONFIGS)
+    cfgs = {name: parse(REPO / "configs" / f"{name}.json") for name in CONFIGS}
+    for name, cfg in cfgs.items():
+        assert isinstance(cfg.policy, PerAct3DConfig)
+        assert cfg.policy.reconstruction == CONFIGS[name]
+        assert cfg.dataset.repo_id == "local/open_drawer" and cfg.dataset.root == "data/open_drawer"
+        assert cfg.dataset.depth_output_unit == "m"
+        assert cfg.policy.device == "cpu" and cfg.policy.push_to_hub is False and cfg.wandb.enable is False
+        assert cfg.num_workers in (0, 1) and cfg.env_eval_freq == 0
+        assert 0 < cfg.save_freq <= cfg.steps  # periodic checkpoints, so a run can be resumed
+        cfg.validate()  # what lerobot-train runs after parsing (presets, output dir, hub checks)
+        assert cfg.optimizer.lr == cfg.policy.optimizer_lr
+
+    def shared(cfg: TrainPipelineConfig) -> dict:
+        policy = {k: v for k, v in draccus.encode(cfg.policy).items() if k != "reconstruction"}
+        run = {k: getattr(cfg, k) for k in ("seed", "batch_size", "steps", "num_workers", "log_freq", "save_freq")}
+        return {"policy": policy, "run": run, "optimizer": draccus.encode(cfg.optimizer)}
+
+    base = shared(cfgs["peract_baseline"])
+    assert base["policy"]["voxel_size"] == 100 and base["run"]["batch_size"] == 8
+    for name in ("full_reconstruction", "masked_reconstruction"):
+        assert shared(cfgs[name]) == base, name
+    masked = cfgs["masked_reconstruction"].policy
+    assert (masked.mask_ratio, masked.mask_sample_fraction) == (0.8, 0.5)  # the paper's masking
+
+
+def test_cli_flags_override_the_config_file():
+    cfg = parse(REPO / "configs" / "peract_baseline.json",
+                ["--steps=7", "--policy.reconstruction=full", "--dataset.root=/tmp/elsewhere"])
+    assert cfg.steps == 7 and cfg.policy.reconstruction == "full" and str(cfg.dataset.root) == "/tmp/elsewhere"
+
+
+def _train(*args: str) -> None:
+    env = dict(os.environ, HF_HUB_OFFLINE="1", OMP_NUM_THREADS="1", MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    res = subprocess.run([str(LEROBOT_TRAIN), *args], cwd=REPO, env=env, capture_output=True, text=True,
+                         timeout=240)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+
+
+def test_resume_continues_a_run_exactly(recorded_dataset, tmp_path):
+    tiny = [f"--policy.{k}={v}" for k, v in TINY_POLICY.items()]
+    deterministic = ["--policy.augment=false", "--policy.input_dropout=0", "--policy.attn_dropout=0"]
+    common = ["--config_path=configs/full_reconstruction.json", f"--dataset.root={recorded_dataset}",
+              f"--dataset.repo_id={RECORDED_REPO}", "--batch_size=2", "--log_freq=1", *tiny,
+              *deterministic]
+    straight, split = tmp_path / "straight", tmp_path / "split"
+    _train(*common, "--steps=4", "--save_freq=4", f"--output_dir={straight}")
+    _train(*common, "--steps=2", "--save_freq=2", f"--output_dir={split}")
+    last = split / "checkpoints" / "last" / "pretrained_model"
+    assert json.loads((last / "train_config.json").read_text())["steps"] == 2
+    _train("--resume=true", f"--config_path={last / 'train_config.json'}", "--steps=4")
+
+    a, b = straight / "checkpoints" / "000004", split / "checkpoints" / "000004"
+    assert json.loads((b / "training_state" / "training_step.json").read_text())["step"] == 4
+    wa, wb = load_file(a / "pretrained_model" / "model.safetensors"), load_file(b / "pretrained_model" / "model.safetensors")
+    w2 = load_file(split / "checkpoints" / "000002" / "pretrained_model" / "model.safetensors")
+    assert wa.keys() == wb.keys()
+    assert any(not w2[k].equal(wb[k]) for k in wb)  # the resumed run did train
+    for k in wa:
+        assert wa[k].equal(wb[k]), k
+    oa = load_file(a / "training_state" / "optimizer_state.safetensors")
+    ob = load_file(b / "training_state" / "optimizer_state.safetensors")
+    for k in oa:
+        assert oa[k].equal(ob[k]), k
