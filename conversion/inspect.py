@@ -47,26 +47,28 @@ def main(argv=None) -> int:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from scipy.spatial.transform import Rotation
 
-    from conversion.record import METADATA_FILE
-    from lerobot_peract3d import schema
+    from conversion.reader import METADATA_FILE, SchemaError, open_dataset
 
     info_path = args.root / "meta" / "info.json"
     if not info_path.is_file():
         print(f"error: no LeRobot dataset at {args.root} ({info_path} is missing)", file=sys.stderr)
         return 2
-    repo_id = f"local/{args.root.name}"
-    ds = LeRobotDataset(repo_id, root=args.root, episodes=[args.episode], depth_output_unit="m")
+    try:
+        ds = open_dataset(f"local/{args.root.name}", root=args.root, episodes=[args.episode])
+    except SchemaError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     if not 0 <= args.frame < ds.num_frames:
         print(f"error: episode {args.episode} has {ds.num_frames} frames; --frame {args.frame} is out of range",
               file=sys.stderr)
         return 2
     item = ds[args.frame]
-    meta_path = args.root / METADATA_FILE
-    bounds = json.loads(meta_path.read_text())["workspace_bounds"] if meta_path.is_file() else schema.WORKSPACE_BOUNDS
+    bounds = json.loads((args.root / METADATA_FILE).read_text())["workspace_bounds"]
     pts, cols = fused_cloud(item, bounds)
+    from lerobot_peract3d import schema
+
     action = item[schema.ACTION_KEY].numpy()
     state = item[schema.STATE_KEY].numpy()
 

@@ -22,12 +22,10 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from conversion.reader import METADATA_FILE, SCHEMA_NAME, SCHEMA_VERSION, SchemaError, check_schema, recorded_seeds
 from lerobot_peract3d import schema
 from lerobot_peract3d.keyframes import next_keyframe_index
 
-METADATA_FILE = "meta/peract3d.json"  # our schema's name, version, workspace bounds, condition names
-SCHEMA_NAME = "peract3d-drawer"
-SCHEMA_VERSION = 1
 MAX_ATTEMPTS_PER_EPISODE = 5
 EPISODE_LABELS = ("episode.seed", "episode.condition", "episode.drawer")  # condition/drawer as schema indices
 
@@ -40,7 +38,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog="python -m conversion.record", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repo-id", required=True, help="dataset id, e.g. local/open_drawer or user/name for the Hub")
-    ap.add_argument("--root", required=True, type=Path, help="dataset folder (must not exist unless --resume)")
+    ap.add_argument("--root", type=Path, default=None,
+                    help="dataset folder (must not exist unless --resume); default $HF_LEROBOT_HOME/<repo-id>")
     ap.add_argument("--episodes", type=int, default=10, help="successful demos to add")
     ap.add_argument("--condition", default="open_drawer", help=f"one of {', '.join(schema.CONDITIONS)}")
     ap.add_argument("--drawer", default="random", help="top, middle, bottom, or random (drawn per seed)")
@@ -63,35 +62,22 @@ def check_args(args: argparse.Namespace) -> None:
         raise RecordError(f"--episodes must be at least 1, got {args.episodes}")
     if not 0 <= args.seed < EVAL_SEED_OFFSET:
         raise RecordError(f"--seed must be in [0, {EVAL_SEED_OFFSET}): seeds from {EVAL_SEED_OFFSET} on are evaluation's")
+    if args.root is None:
+        from lerobot.utils.constants import HF_LEROBOT_HOME
+
+        args.root = HF_LEROBOT_HOME / args.repo_id
     root: Path = args.root
     if root.exists() and not root.is_dir():
         raise RecordError(f"--root {root} is a file, not a dataset folder")
     if args.resume:
         if not (root / "meta" / "info.json").is_file():
             raise RecordError(f"--resume: no LeRobot dataset at {root} (meta/info.json is missing)")
-        check_schema(root)
+        try:
+            check_schema(root)
+        except SchemaError as e:
+            raise RecordError(f"--resume: {e}") from e
     elif root.exists():
         raise RecordError(f"--root {root} already exists; pass --resume to append to it (nothing was overwritten)")
-
-
-def check_schema(root: Path) -> None:
-    """Refuse to append to a dataset of another schema (or a foreign LeRobot dataset)."""
-    meta_path = root / METADATA_FILE
-    if not meta_path.is_file():
-        raise RecordError(f"--resume: {root} is not a peract3d dataset ({METADATA_FILE} is missing)")
-    meta = json.loads(meta_path.read_text())
-    if meta.get("schema") != SCHEMA_NAME or meta.get("version") != SCHEMA_VERSION:
-        raise RecordError(f"--resume: {root} has schema {meta.get('schema')!r} v{meta.get('version')}, "
-                          f"this recorder writes {SCHEMA_NAME!r} v{SCHEMA_VERSION}")
-    info = json.loads((root / "meta" / "info.json").read_text())
-    expected = schema.dataset_features(use_videos=meta.get("rgb_video", False))
-    missing = sorted(set(expected) - set(info.get("features", {})))
-    if missing:
-        raise RecordError(f"--resume: {root} lacks features {missing}")
-    for key, ft in expected.items():
-        if list(info["features"][key]["shape"]) != list(ft["shape"]):
-            raise RecordError(f"--resume: feature {key!r} has shape {info['features'][key]['shape']} in {root}, "
-                              f"expected {list(ft['shape'])}")
 
 
 def dataset_features(use_videos: bool) -> dict:
@@ -111,17 +97,6 @@ def write_metadata(root: Path, use_videos: bool) -> None:
     tmp = root / (METADATA_FILE + ".tmp")
     tmp.write_text(json.dumps(meta, indent=2))
     tmp.replace(root / METADATA_FILE)
-
-
-def recorded_seeds(root: Path) -> list[int]:
-    """Seeds of the episodes already in a dataset (read from its parquet data, no LeRobot needed)."""
-    import pyarrow.parquet as pq
-
-    seeds: set[int] = set()
-    for f in sorted((root / "data").glob("chunk-*/file-*.parquet")):
-        col = pq.read_table(f, columns=["episode.seed"]).column("episode.seed").to_pylist()
-        seeds.update(int(np.asarray(v).reshape(-1)[0]) for v in col)
-    return sorted(seeds)
 
 
 def demo_frames(demo) -> list[dict]:

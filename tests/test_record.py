@@ -133,3 +133,50 @@ def test_killed_mid_episode_keeps_finished_episodes(tmp_path, sig):
         assert ds.meta.total_episodes == 2
         seeds = np.unique(np.stack(ds.hf_dataset.with_format("numpy")["episode.seed"]))
         assert seeds.tolist() == [10, 11]
+
+
+def test_offline_by_repo_id_from_hf_lerobot_home(recorded, tmp_path):
+    """A dataset under $HF_LEROBOT_HOME/<repo_id> opens by repo id alone with the Hub switched off."""
+    import shutil
+
+    home = tmp_path / "lerobot_home"
+    shutil.copytree(recorded, home / REPO)
+    code = ("from conversion.reader import open_dataset; from lerobot_peract3d import schema; "
+            f"ds = open_dataset('{REPO}'); d = ds[0][schema.depth_key('front')]; "
+            "print(ds.meta.total_episodes, float(d[d > 0].median()))")
+    env = {**os.environ, "HF_LEROBOT_HOME": str(home), "HF_HUB_OFFLINE": "1"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    episodes, median_depth = out.stdout.split()[-2:]
+    assert int(episodes) == len(RECORDED_SEEDS) and 0.5 < float(median_depth) < 3.0  # metres, not mm
+
+
+def test_open_dataset_refuses_a_foreign_dataset(tmp_path):
+    from conversion.reader import SchemaError, check_schema
+
+    (tmp_path / "meta").mkdir()
+    (tmp_path / "meta" / "info.json").write_text(json.dumps({"features": {}}))
+    with pytest.raises(SchemaError, match="not a peract3d dataset"):
+        check_schema(tmp_path)
+
+
+def test_push_is_lerobots_push_to_hub(recorded, monkeypatch):
+    """--push-to-hub is one call of LeRobot's own push_to_hub on the recorded dataset (no network here)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    calls = []
+    monkeypatch.setattr(LeRobotDataset, "push_to_hub", lambda self, **kw: calls.append((self.repo_id, self.root, kw)))
+    record.push("user/open_drawer", recorded, private=True)
+    assert calls == [("user/open_drawer", recorded, {"private": True})]
+
+
+def test_inspect_draws_the_fused_cloud(recorded, tmp_path):
+    from PIL import Image
+
+    from conversion import inspect
+
+    out = tmp_path / "view.png"
+    assert inspect.main([str(recorded), "--episode", "1", "--frame", "30", "--out", str(out)]) == 0
+    img = np.asarray(Image.open(out).convert("RGB"))
+    assert img.shape[0] > 400 and img.std() > 10  # a real picture, not a blank canvas
+    assert inspect.main([str(recorded), "--episode", "0", "--frame", "99999", "--out", str(out)]) == 2
