@@ -17,6 +17,8 @@ Unbatched single frames ((3, H, W), (9,), (11,), ...) get a batch dimension of 1
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 from torch import Tensor
@@ -31,7 +33,9 @@ from lerobot_peract3d.geometry import depth_to_world_points, valid_depth_mask
 from lerobot_peract3d.losses import action_losses, occupancy_loss, rgb_loss, translation_loss
 from lerobot_peract3d.masking import random_patch_mask
 from lerobot_peract3d.network import NetworkConfig, PerAct3DNetwork
-from lerobot_peract3d.voxelizer import Voxelizer, VoxelBatch, patch_major_to_ijk, raster_to_patch_major
+from lerobot_peract3d.voxelizer import (
+    NUM_FEATURES, Voxelizer, VoxelBatch, patch_major_to_ijk, raster_to_patch_major,
+)
 
 FINGER_SCALE = 25.0  # robosuite Panda finger qpos spans ~[0, 0.04] m: scaled to ~[0, 1]
 MILLIMETRE_HINT = 20.0  # a typical depth above this many "metres" is millimetres
@@ -40,6 +44,19 @@ MILLIMETRE_HINT = 20.0  # a typical depth above this many "metres" is millimetre
 def _depth_error(key: str) -> ValueError:
     return ValueError(f"{key} looks like millimetres (values > {MILLIMETRE_HINT}); peract3d needs metres: "
                       f"pass --dataset.depth_output_unit=m (LeRobotDataset(..., depth_output_unit='m'))")
+
+
+@dataclass
+class Reconstruction:
+    """Everything the network predicts for a batch, decoded at every patch (see PerAct3DPolicy.reconstruct).
+    Per-voxel tensors are over all G^3 voxels in patch-major order (voxelizer.patch_major_to_raster converts)."""
+
+    voxels: VoxelBatch  # the input grid (before masking)
+    hidden: Tensor | None  # (B, P^3) bool: patches hidden from the encoder, or None
+    occupancy: Tensor  # (B, G^3) p(voxel occupied) = p(patch occupied) * p(voxel occupied | patch occupied)
+    rgb: Tensor  # (B, G^3, 3) predicted colour in (-1, 1)
+    translation_log_probs: Tensor  # (B, G^3) log p(next gripper position in voxel)
+    action: Tensor  # (B, 9) the decoded action, as select_action
 
 
 class PerAct3DPolicy(PreTrainedPolicy):
@@ -79,6 +96,34 @@ class PerAct3DPolicy(PreTrainedPolicy):
         vox = self.voxelizer(points, colors, valid)
         out = self._run_network(vox, None, proprio, tasks, offset_patch=None, recon=False)
         return self._decode(out)
+
+    @torch.no_grad()
+    def reconstruct(self, batch: dict[str, Tensor], hidden: Tensor | None = None) -> Reconstruction:
+        """Decode every patch of the grid: occupancy and RGB of all G^3 voxels (the paper's Fig. 2) and the
+        translation distribution. hidden (B, P^3) bool hides those patches from the encoder (masked
+        reconstruction); None shows every occupied patch, as select_action does (same action then).
+        Call it in eval mode (dropout stays active in train mode). Costs ~G^3 x 4 floats per sample."""
+        cfg = self.config
+        points, colors, valid, proprio, tasks = self._observation(batch)
+        vox = self.voxelizer(points, colors, valid)
+        b, n, p3 = vox.batch_size, vox.num_patches, cfg.patch_size**3
+        dev = points.device
+        if hidden is not None and hidden.shape != (b, n):
+            raise ValueError(f"hidden must be (B={b}, P^3={n}) bool; got {tuple(hidden.shape)}")
+        # one row per patch (empty ones too), in the same (sample, patch) order as the voxelizer's rows
+        feats = torch.zeros(b * n, p3, NUM_FEATURES, device=dev, dtype=vox.patch_features.dtype)
+        feats[vox.patch_sample * n + vox.patch_id] = vox.patch_features
+        sample = torch.arange(b, device=dev).repeat_interleave(n)
+        pid = torch.arange(n, device=dev).repeat(b)
+        visible = vox.patch_occupied.flatten()
+        if hidden is not None:
+            visible = visible & ~hidden.to(dev).flatten()
+        out = self.model(feats, sample, pid, visible, hidden, proprio, tasks, offset_patch=None, occupancy=True,
+                         recon_rows=torch.arange(b * n, device=dev))
+        occ = torch.sigmoid(out.occupancy_patch).reshape(b * n, 1) * torch.sigmoid(out.occupancy_voxel)
+        return Reconstruction(voxels=vox, hidden=hidden, occupancy=occ.reshape(b, n * p3),
+                              rgb=out.rgb.reshape(b, n * p3, 3), translation_log_probs=out.translation_log_probs(),
+                              action=self._decode(out))
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
         cfg = self.config
@@ -170,12 +215,12 @@ class PerAct3DPolicy(PreTrainedPolicy):
             if rgb.shape[0] != depth.shape[0] or rgb.shape[-2:] != depth.shape[-2:]:
                 raise ValueError(f"{schema.rgb_key(cam)} has shape {tuple(rgb.shape)} but {schema.depth_key(cam)} "
                                  f"has {tuple(depth.shape)}: image and depth must be the same size")
-            _check_metres(depth, schema.depth_key(cam))
             b = rgb.shape[0]
             ks.append(_calibration(batch[schema.intrinsics_key(cam)], 3, b, schema.intrinsics_key(cam)).to(dev))
             ts.append(_calibration(batch[schema.extrinsics_key(cam)], 4, b, schema.extrinsics_key(cam)).to(dev))
             rgbs.append(rgb.float())
             depths.append(depth)
+        _check_metres(depths, [schema.depth_key(cam) for cam in cfg.cameras])
         b = rgbs[0].shape[0]
         shapes = {tuple(r.shape) for r in rgbs}
         if len(shapes) != 1:
@@ -243,9 +288,14 @@ def _calibration(x: Tensor, n: int, batch_size: int, key: str) -> Tensor:
     return x
 
 
-def _check_metres(depth: Tensor, key: str) -> None:
-    """Millimetre depth would silently voxelize to nothing (all beyond max depth): refuse it loudly."""
-    sample = depth[..., ::8, ::8]
+def _check_metres(depths: list[Tensor], keys: list[str]) -> None:
+    """Millimetre depth would silently voxelize to nothing (all beyond max depth): refuse it loudly.
+
+    The unit is a property of the whole dataset (LeRobot converts every depth key alike), so all cameras are
+    judged together: one camera alone can legitimately read hundreds of metres, the far plane, when it sees
+    only sky (a wrist camera turned upward), which a per-camera test would mistake for millimetres.
+    """
+    sample = torch.cat([d[..., ::8, ::8].reshape(-1) for d in depths])
     sample = sample[torch.isfinite(sample) & (sample > 0)]
     if sample.numel() and float(sample.median()) > MILLIMETRE_HINT:
-        raise _depth_error(key)
+        raise _depth_error(", ".join(keys))

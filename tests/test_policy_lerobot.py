@@ -134,10 +134,18 @@ def test_errors_name_the_key(dataset):
     del bad["task"]
     with pytest.raises(KeyError, match="task"):
         policy.select_action(bad)
-    bad = dict(good)
-    bad[schema.depth_key("front")] = bad[schema.depth_key("front")] * 1000.0
-    with pytest.raises(ValueError, match="depth_output_unit=m"):
+    bad = dict(good)  # depth read in LeRobot's default unit: every camera in millimetres
+    for cam in schema.CAMERAS:
+        bad[schema.depth_key(cam)] = bad[schema.depth_key(cam)] * 1000.0
+    with pytest.raises(ValueError, match="observation.images.front_depth.*depth_output_unit=m"):
         policy.select_action(bad)
+    sky = dict(good)  # a camera that sees only sky reads the far plane (530 m in our world): metres, not mm
+    sky[schema.depth_key("wrist")] = torch.full_like(good[schema.depth_key("wrist")], 460.0)
+    assert torch.isfinite(policy.select_action(sky)).all()
+    half = dict(good)
+    half[schema.depth_key("wrist")] = good[schema.depth_key("wrist")].clone()
+    half[schema.depth_key("wrist")][..., :80, :] = 300.0  # most of it sky, the rest real
+    assert torch.isfinite(policy.select_action(half)).all()
     policy.train()
     bad = dict(good)
     del bad[schema.ACTION_KEY]
