@@ -52,16 +52,14 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def check_args(args: argparse.Namespace) -> None:
-    from lerobot_peract3d.sim.keyframe_env import EVAL_SEED_OFFSET
-
     if args.condition not in schema.CONDITIONS:
         raise RecordError(f"--condition {args.condition!r} is unknown; expected one of {schema.CONDITIONS}")
     if args.drawer != "random" and args.drawer not in schema.DRAWERS:
         raise RecordError(f"--drawer {args.drawer!r} is unknown; expected 'random' or one of {schema.DRAWERS}")
     if args.episodes < 1:
         raise RecordError(f"--episodes must be at least 1, got {args.episodes}")
-    if not 0 <= args.seed < EVAL_SEED_OFFSET:
-        raise RecordError(f"--seed must be in [0, {EVAL_SEED_OFFSET}): seeds from {EVAL_SEED_OFFSET} on are evaluation's")
+    if not 0 <= args.seed < schema.EVAL_SEED_OFFSET:
+        raise RecordError(f"--seed must be in [0, {schema.EVAL_SEED_OFFSET}): seeds from {schema.EVAL_SEED_OFFSET} on are evaluation's")
     if args.root is None:
         from lerobot.utils.constants import HF_LEROBOT_HOME
 

@@ -77,6 +77,9 @@ ACTION_NAMES: tuple[str, ...] = ("x", "y", "z", "qx", "qy", "qz", "qw", "gripper
 ACTION_DIM = len(ACTION_NAMES)
 CONTROLLER_NAMES: tuple[str, ...] = ("dx", "dy", "dz", "dax", "day", "daz", "gripper")  # robosuite OSC delta
 
+# Eval episodes use seeds from here on; the recorder refuses them, so eval and training episodes never coincide.
+EVAL_SEED_OFFSET = 100_000
+
 # Episodes the policy is run for at most, in keyframes (an expert demo has 5).
 MAX_KEYFRAMES = 10
 

@@ -54,6 +54,9 @@ class RobosuiteDrawerEnv(EnvConfig):
     fps: int = 2  # keyframes per second of video, not the control rate
     drawer: str = "random"
     episode_length: int = schema.MAX_KEYFRAMES  # in keyframes
+    # episode seed = seed_offset + lerobot-eval's seed + i: the default keeps eval seeds apart from recorded ones;
+    # 0 replays the recording seeds (the training episodes), which is how the benchmark picks its checkpoint
+    seed_offset: int = schema.EVAL_SEED_OFFSET
     features: dict[str, PolicyFeature] = field(default_factory=_features)
     features_map: dict[str, str] = field(default_factory=_features_map)
 
@@ -65,7 +68,7 @@ class RobosuiteDrawerEnv(EnvConfig):
 
     @property
     def gym_kwargs(self) -> dict:
-        return {"drawer": self.drawer, "max_keyframes": self.episode_length,
+        return {"drawer": self.drawer, "max_keyframes": self.episode_length, "seed_offset": self.seed_offset,
                 "max_episode_steps": self.episode_length}
 
 

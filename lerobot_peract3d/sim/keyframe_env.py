@@ -21,7 +21,6 @@ from lerobot_peract3d.sim.cameras import render_cameras
 from lerobot_peract3d.sim.motion import GRIPPER_CLOSE, GRIPPER_OPEN, move_to, set_gripper
 from lerobot_peract3d.sim.world import CabinetWorld, draw_episode
 
-EVAL_SEED_OFFSET = 100_000  # eval episodes are seeds >= this; the recorder refuses them, so the sets are disjoint
 RENDER_CAMERA = "left_shoulder"
 
 
@@ -56,7 +55,7 @@ class DrawerKeyframeEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 2}
 
     def __init__(self, condition: str = "open_drawer", drawer: str = "random", max_keyframes: int = schema.MAX_KEYFRAMES,
-                 seed_offset: int = EVAL_SEED_OFFSET, render_mode: str = "rgb_array", render_size: int = 256):
+                 seed_offset: int = schema.EVAL_SEED_OFFSET, render_mode: str = "rgb_array", render_size: int = 256):
         draw_episode(0, condition, drawer)  # validates the names before any MuJoCo work
         self.condition, self.drawer, self.seed_offset = condition, drawer, seed_offset
         self.max_keyframes = max_keyframes

@@ -1,0 +1,191 @@
+"""The paper's Table I in our world: three rows trained and evaluated on the six conditions, with intervals.
+
+    python -m benchmarks.table1 --budget 0.05   # a quick run (minutes)
+    python -m benchmarks.table1 --budget 1      # the full run
+
+1. records 10 expert demos of `open_drawer` (random drawer, seeds from 0) unless the dataset is there;
+2. trains each row with its `configs/` file (same seed and budget): PerAct (no reconstruction), full and masked
+   reconstruction; `--budget` scales the configs' steps;
+3. picks each row's checkpoint as the paper did, by success on the *training* episodes (the recorded seeds,
+   replayed with `--env.seed_offset=0`), the later checkpoint on ties;
+4. evaluates the chosen checkpoint on every condition with `lerobot-eval` on fixed eval seeds (from 100000 on),
+   at least 25 episodes per cell at budget 1, and prints a Markdown table laid out like the paper's with each
+   cell's Wilson 95% interval and the paper's figure beside it; writes table1.json and table1.png.
+Every step is a real `conversion.record`, `lerobot-train` or `lerobot-eval` run; finished steps are reused.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from lerobot_peract3d.schema import CONDITIONS
+
+ROWS = {  # row name -> (config file, the paper's Table I row)
+    "PerAct": ("configs/peract_baseline.json", [60, 10, 10, 40, 0, 60]),
+    "w/ Full Reconstruction": ("configs/full_reconstruction.json", [70, 60, 20, 80, 0, 90]),
+    "w/ Masked Reconstruction": ("configs/masked_reconstruction.json", [90, 10, 20, 90, 0, 80]),
+}
+REPO_ID = "local/open_drawer"
+DEMOS = 10
+BIN = Path(sys.executable).parent
+
+
+def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval for a binomial proportion, in percent."""
+    if n == 0:
+        return 0.0, 100.0
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return 100 * max(0.0, centre - half), 100 * min(1.0, centre + half)
+
+
+def run(cmd: list[str], log: Path) -> None:
+    """Run one CLI step, its output in `log`; fail loudly with the log's tail."""
+    log.parent.mkdir(parents=True, exist_ok=True)
+    print(f"$ {' '.join(cmd)}", flush=True)
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    with open(log, "w") as f:
+        rc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=env).returncode
+    if rc:
+        raise RuntimeError(f"{cmd[0]} failed (exit {rc}); last lines of {log}:\n" + "".join(open(log).readlines()[-30:]))
+
+
+def evaluate(checkpoint: Path, condition: str, episodes: int, out: Path, seed: int, seed_offset: int | None = None) -> list[bool]:
+    """Per-episode successes of one lerobot-eval run (reused if it already ran)."""
+    info = out / "eval_info.json"
+    if not info.is_file():
+        cmd = [str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--env.type=robosuite_drawer",
+               f"--env.task={condition}", f"--eval.n_episodes={episodes}", "--eval.batch_size=1",
+               "--policy.device=cpu", f"--seed={seed}", f"--output_dir={out}"]
+        if seed_offset is not None:
+            cmd.append(f"--env.seed_offset={seed_offset}")
+        run(cmd, out.with_suffix(".log"))
+    metrics = json.loads(info.read_text())["per_task"][0]["metrics"]
+    return [bool(s) for s in metrics["successes"]]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.table1", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--budget", type=float, default=1.0, help="scales training steps and episodes (1 = full run)")
+    ap.add_argument("--out", type=Path, default=Path("outputs/table1"))
+    ap.add_argument("--data", type=Path, default=Path("data/open_drawer"))
+    ap.add_argument("--rows", nargs="+", default=list(ROWS), choices=list(ROWS))
+    ap.add_argument("--conditions", nargs="+", default=list(CONDITIONS), choices=list(CONDITIONS))
+    args = ap.parse_args(argv)
+    start = time.perf_counter()
+    eval_episodes = max(2, round(25 * args.budget))
+    select_episodes = max(2, round(DEMOS * args.budget))
+    out = args.out / f"budget_{args.budget:g}"
+
+    if not (args.data / "meta" / "info.json").is_file():
+        run([sys.executable, "-m", "conversion.record", "--repo-id", REPO_ID, "--root", str(args.data),
+             "--episodes", str(DEMOS), "--condition", "open_drawer", "--drawer", "random", "--seed", "0"],
+            out / "record.log")
+    from conversion.reader import recorded_seeds
+
+    train_seeds = recorded_seeds(args.data)
+
+    results = {}
+    for row in args.rows:
+        config_path, paper = ROWS[row]
+        cfg = json.loads(Path(config_path).read_text())
+        steps = max(10, round(cfg["steps"] * args.budget))
+        save_freq = max(5, steps // 4)
+        train_dir = out / Path(config_path).stem / "train"
+        checkpoints_dir = train_dir / "checkpoints"
+        if not (checkpoints_dir / f"{steps:06d}").is_dir():
+            if train_dir.exists():
+                raise RuntimeError(f"{train_dir} holds an unfinished run: remove it or resume it with lerobot-train")
+            run([str(BIN / "lerobot-train"), f"--config_path={config_path}", f"--dataset.root={args.data}",
+                 f"--dataset.repo_id={REPO_ID}", f"--steps={steps}", f"--save_freq={save_freq}",
+                 f"--output_dir={train_dir}"], train_dir.with_suffix(".log"))
+        # the paper's model selection: best success on the training episodes
+        candidates = sorted(p for p in checkpoints_dir.iterdir() if p.name.isdigit())
+        scored = []
+        for ckpt in candidates:
+            ok = evaluate(ckpt / "pretrained_model", "open_drawer", select_episodes,
+                          out / Path(config_path).stem / f"select_{ckpt.name}", seed=train_seeds[0], seed_offset=0)
+            scored.append((sum(ok), int(ckpt.name), ckpt))
+        best_success, best_step, best = max(scored)
+        print(f"{row}: checkpoint step {best_step} chosen, {best_success}/{select_episodes} on training episodes "
+              f"(of {[(s, n) for n, s, _ in scored]})", flush=True)
+        cells = {}
+        for condition in args.conditions:
+            ok = evaluate(best / "pretrained_model", condition, eval_episodes,
+                          out / Path(config_path).stem / f"eval_{condition}", seed=1000)
+            lo, hi = wilson(sum(ok), len(ok))
+            cells[condition] = {"successes": sum(ok), "episodes": len(ok), "pc_success": 100 * sum(ok) / len(ok),
+                                "wilson95": [round(lo, 1), round(hi, 1)],
+                                "paper": paper[CONDITIONS.index(condition)]}
+        results[row] = {"config": config_path, "steps": steps, "chosen_step": best_step,
+                        "selection": {str(n): s for s, n, _ in scored}, "cells": cells}
+
+    table = markdown(results, args.conditions)
+    print("\n" + table)
+    summary = {"budget": args.budget, "eval_episodes_per_cell": eval_episodes, "train_seeds": train_seeds,
+               "selection_episodes": select_episodes, "seconds": round(time.perf_counter() - start), "rows": results}
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "table1.json").write_text(json.dumps(summary, indent=2))
+    (out / "table1.md").write_text(table + "\n")
+    plot(results, args.conditions, out / "table1.png")
+    print(f"\nwrote {out / 'table1.json'}, {out / 'table1.md'}, {out / 'table1.png'} "
+          f"({summary['seconds']} s)")
+    return 0
+
+
+def markdown(results: dict, conditions: list[str]) -> str:
+    head = "| model | " + " | ".join(conditions) + " | average |"
+    lines = [head, "|" + "---|" * (len(conditions) + 2)]
+    for row, r in results.items():
+        cells, ours, theirs = [], [], []
+        for c in conditions:
+            cell = r["cells"][c]
+            lo, hi = cell["wilson95"]
+            cells.append(f"{cell['pc_success']:.0f} [{lo:.0f}–{hi:.0f}] (paper {cell['paper']})")
+            ours.append(cell["pc_success"])
+            theirs.append(cell["paper"])
+        lines.append(f"| {row} | " + " | ".join(cells) +
+                     f" | {sum(ours) / len(ours):.1f} (paper {sum(theirs) / len(theirs):.1f}) |")
+    n = next(iter(results.values()))["cells"][conditions[0]]["episodes"] if results else 0
+    lines.append(f"\nSuccess %, {n} episodes per cell, [Wilson 95% interval], the paper's Table I figure in brackets.")
+    return "\n".join(lines)
+
+
+def plot(results: dict, conditions: list[str], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, ax = plt.subplots(figsize=(11, 4.5))
+    width = 0.8 / max(1, len(results))
+    x = np.arange(len(conditions))
+    for i, (row, r) in enumerate(results.items()):
+        vals = np.array([r["cells"][c]["pc_success"] for c in conditions])
+        lo = np.array([r["cells"][c]["wilson95"][0] for c in conditions])
+        hi = np.array([r["cells"][c]["wilson95"][1] for c in conditions])
+        ax.bar(x + i * width, vals, width, yerr=[vals - lo, hi - vals], capsize=3, label=row)
+        ax.scatter(x + i * width, [r["cells"][c]["paper"] for c in conditions], marker="_", s=200, color="k",
+                   zorder=3, label="paper" if i == 0 else None)
+    ax.set_xticks(x + width * (len(results) - 1) / 2, conditions, rotation=15)
+    ax.set_ylabel("success %")
+    ax.set_ylim(0, 105)
+    ax.legend(fontsize=8)
+    ax.set_title("Open drawer: success per condition, Wilson 95% intervals (black: the paper's Table I)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,74 @@
+"""Evaluation: lerobot-eval and in-training eval in the cabinet world, seeds, and the Table I arithmetic."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from benchmarks.table1 import markdown, wilson
+from tiny_configs import RECORDED_REPO, RECORDED_SEEDS
+
+BIN = Path(sys.executable).parent
+TINY_CLI = ["--policy.voxel_size=40", "--policy.num_latents=16", "--policy.latent_dim=32", "--policy.token_dim=32",
+            "--policy.self_attn_layers=1", "--policy.head_hidden_dim=64"]
+
+
+def test_wilson_interval():
+    lo, hi = wilson(6, 10)
+    assert round(lo) == 31 and round(hi) == 83  # the figure quoted for the paper's 6/10 cells
+    assert wilson(0, 25)[0] == 0.0 and wilson(25, 25)[1] == 100.0
+    lo, hi = wilson(20, 25)
+    assert lo < 80 < hi
+
+
+def test_markdown_table_layout():
+    cells = {c: {"pc_success": 50.0, "wilson95": [20.0, 80.0], "paper": 60, "episodes": 4} for c in ("a", "b")}
+    table = markdown({"PerAct": {"cells": cells}}, ["a", "b"])
+    assert "| model | a | b | average |" in table
+    assert "50 [20–80] (paper 60)" in table and "50.0 (paper 60.0)" in table
+
+
+def test_train_with_in_training_eval_then_lerobot_eval(recorded_dataset, tmp_path):
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    out = tmp_path / "train"
+    train = [str(BIN / "lerobot-train"), "--policy.type=peract3d", *TINY_CLI, f"--dataset.repo_id={RECORDED_REPO}",
+             f"--dataset.root={recorded_dataset}", "--dataset.depth_output_unit=m", "--policy.device=cpu",
+             "--policy.push_to_hub=false", "--wandb.enable=false", "--steps=2", "--batch_size=2", "--num_workers=0",
+             "--save_freq=2", f"--output_dir={out}", "--env.type=robosuite_drawer", "--env_eval_freq=2",
+             "--eval.n_episodes=1", "--eval.batch_size=1", "--env.episode_length=2"]
+    r = subprocess.run(train, env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    assert "Suite overall aggregated" in r.stdout + r.stderr
+    assert list((out / "eval").glob("videos_step_000002/*/eval_episode_0.mp4"))
+    ev = tmp_path / "eval"
+    cmd = [str(BIN / "lerobot-eval"), f"--policy.path={out}/checkpoints/last/pretrained_model",
+           "--env.type=robosuite_drawer", "--env.task=small_body", "--env.episode_length=2", "--eval.n_episodes=1",
+           "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={ev}"]
+    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    info = json.loads((ev / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 1 and info["overall"]["pc_success"] in (0.0, 100.0)
+
+
+def test_seed_offset_replays_training_episodes_and_eval_seeds_are_apart():
+    from lerobot_peract3d.sim.keyframe_env import DrawerKeyframeEnv
+    from lerobot_peract3d.sim.world import draw_episode
+
+    env = DrawerKeyframeEnv(seed_offset=0)
+    _, info = env.reset(seed=RECORDED_SEEDS[1])
+    assert info["episode_seed"] == RECORDED_SEEDS[1] and env.world.episode == draw_episode(RECORDED_SEEDS[1])
+    env.close()
+    env = DrawerKeyframeEnv()
+    _, info = env.reset(seed=RECORDED_SEEDS[1])
+    assert info["episode_seed"] >= 100_000
+    env.close()
+
+
+def test_env_config_rejects_unknown_condition():
+    from lerobot_peract3d.sim.env_config import RobosuiteDrawerEnv
+
+    with pytest.raises(ValueError, match="--env.task='blue'"):
+        RobosuiteDrawerEnv(task="blue")
