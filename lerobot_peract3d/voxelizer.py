@@ -40,6 +40,14 @@ def patch_major_to_ijk(ids: Tensor, grid: int, patch: int) -> Tensor:
     return p * patch + w
 
 
+def patch_major_to_raster(x: Tensor, grid: int, patch: int) -> Tensor:
+    """Per-voxel values (B, G^3, ...) in patch-major order -> (B, G, G, G, ...) in raster (i, j, k) = (x, y, z)."""
+    ijk = patch_major_to_ijk(torch.arange(grid**3, device=x.device), grid, patch)  # (G^3, 3)
+    out = torch.empty_like(x)
+    out[:, (ijk[:, 0] * grid + ijk[:, 1]) * grid + ijk[:, 2]] = x
+    return out.reshape(x.shape[0], grid, grid, grid, *x.shape[2:])
+
+
 @dataclass
 class VoxelBatch:
     """A batch of voxelized scenes. V = occupied patches over the whole batch, rows sorted by (sample, patch)."""

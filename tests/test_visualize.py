@@ -1,0 +1,46 @@
+"""`python -m lerobot_peract3d.visualize` on a tiny saved checkpoint and a real recorded frame, and the
+`PerAct3DPolicy.reconstruct` it draws from."""
+
+import sys
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).parent))
+from tiny_configs import RECORDED_REPO, TINY_POLICY  # noqa: E402
+
+from lerobot_peract3d import visualize  # noqa: E402
+from lerobot_peract3d.configuration_peract3d import PerAct3DConfig  # noqa: E402
+from lerobot_peract3d.modeling_peract3d import PerAct3DPolicy  # noqa: E402
+from lerobot_peract3d.voxelizer import patch_major_to_raster  # noqa: E402
+
+
+def test_writes_a_png_from_a_saved_checkpoint(recorded_dataset, tmp_path, capsys):
+    torch.manual_seed(0)
+    PerAct3DPolicy(PerAct3DConfig(**TINY_POLICY)).save_pretrained(tmp_path / "ckpt")
+    out = tmp_path / "fig" / "fig2.png"
+    argv = ["--checkpoint", str(tmp_path / "ckpt"), "--dataset", str(recorded_dataset), "--repo-id", RECORDED_REPO,
+            "--episode", "1", "--frame", "5", "--out", str(out)]
+    assert visualize.main(argv) == 0
+    data = out.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000
+    assert "occupied voxels" in capsys.readouterr().out
+    assert visualize.main(["--checkpoint", str(tmp_path), "--dataset", str(recorded_dataset)]) == 2  # no config.json
+
+
+def test_reconstruct_agrees_with_select_action(recorded_dataset):
+    batch, _ = visualize.load_frame(recorded_dataset, 30, None, RECORDED_REPO)
+    torch.manual_seed(0)
+    policy = PerAct3DPolicy(PerAct3DConfig(**TINY_POLICY)).eval()
+    rec = policy.reconstruct(batch)
+    g3 = policy.config.voxel_size**3
+    assert rec.occupancy.shape == (1, g3) and rec.rgb.shape == (1, g3, 3) and rec.translation_log_probs.shape == (1, g3)
+    assert ((rec.occupancy >= 0) & (rec.occupancy <= 1)).all()
+    torch.testing.assert_close(rec.translation_log_probs.exp().sum(-1), torch.ones(1))
+    torch.testing.assert_close(rec.action, policy.select_action(batch), rtol=0, atol=0)
+    g, p = policy.config.voxel_size, policy.config.patch_size
+    occupied = patch_major_to_raster(rec.voxels.occupancy.flatten(1), g, p)  # (1, G, G, G)
+    assert torch.equal(occupied, rec.voxels.dense()[:, 6] > 0) and occupied.any()
+    hidden = torch.ones(1, (policy.config.voxel_size // policy.config.patch_size) ** 3, dtype=torch.bool)
+    masked = policy.reconstruct(batch, hidden)  # every patch hidden: the prediction must change
+    assert not torch.equal(masked.occupancy, rec.occupancy)
