@@ -72,3 +72,24 @@ def test_env_config_rejects_unknown_condition():
 
     with pytest.raises(ValueError, match="--env.task='blue'"):
         RobosuiteDrawerEnv(task="blue")
+
+
+def test_two_process_training_on_cpu(recorded_dataset, tmp_path):
+    """DDP on the CPU through accelerate (gloo): two ranks, no unused-parameter errors, a checkpoint.
+
+    accelerate's `--cpu` flag runs a single process; `--multi_gpu` on a machine without GPUs starts torchrun
+    ranks that accelerate puts on the CPU.
+    """
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
+    out = tmp_path / "ddp"
+    cmd = [str(BIN / "accelerate"), "launch", "--multi_gpu", "--num_processes", "2", "--num_machines", "1",
+           "--mixed_precision", "no", "--dynamo_backend", "no", "-m", "lerobot.scripts.lerobot_train",
+           "--policy.type=peract3d", *TINY_CLI, f"--dataset.repo_id={RECORDED_REPO}",
+           f"--dataset.root={recorded_dataset}", "--dataset.depth_output_unit=m", "--policy.device=cpu",
+           "--policy.push_to_hub=false", "--wandb.enable=false", "--steps=3", "--batch_size=2", "--num_workers=0",
+           "--log_freq=1", "--save_freq=3", f"--output_dir={out}"]
+    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    log = r.stdout + r.stderr
+    assert r.returncode == 0, log[-4000:]
+    assert "Effective batch size: 2 x 2 = 4" in log
+    assert (out / "checkpoints" / "000003" / "pretrained_model" / "model.safetensors").is_file()
