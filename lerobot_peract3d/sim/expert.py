@@ -14,7 +14,7 @@ from scipy.spatial.transform import Rotation
 
 from lerobot_peract3d.sim.motion import GRIPPER_CLOSE, GRIPPER_OPEN, StepHook, move_to, set_gripper
 
-PITCH_DEG = 45.0  # approach direction's angle below horizontal
+PITCH_DEG = 30.0  # approach's angle below horizontal: at 45 deg the palm hits the handle above (0.15 m)
 PREGRASP_M = 0.10  # stand-off along the approach before the grasp
 GRASP_DEPTH_M = 0.004  # grip site this far past the bar's axis along the approach
 PULL_M = 0.21  # how far the hand pulls along the drawer axis
@@ -30,7 +30,7 @@ class Waypoint:
     then_gripper: float | None = None  # actuate the gripper to this once at the pose
 
 
-def grasp_rotation(out_axis: np.ndarray, current: Rotation, pitch_deg: float = PITCH_DEG) -> Rotation:
+def grasp_rotation(out_axis: np.ndarray, current: Rotation, pitch_deg: float | None = None) -> Rotation:
     """Grip-site orientation: approach (site z) pitched down toward the cabinet, site y along the bar.
 
     The Panda's fingers close along the site's x axis, which therefore lies in the vertical plane of the
@@ -39,7 +39,7 @@ def grasp_rotation(out_axis: np.ndarray, current: Rotation, pitch_deg: float = P
     n = np.array([out_axis[0], out_axis[1], 0.0])
     n /= np.linalg.norm(n)
     up = np.array([0.0, 0.0, 1.0])
-    pitch = np.deg2rad(pitch_deg)
+    pitch = np.deg2rad(PITCH_DEG if pitch_deg is None else pitch_deg)
     approach = -np.cos(pitch) * n - np.sin(pitch) * up
     candidates = []
     for bar in (np.cross(up, n), -np.cross(up, n)):
