@@ -77,13 +77,14 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.table1", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--budget", type=float, default=1.0, help="scales training steps and episodes (1 = full run)")
+    ap.add_argument("--eval-episodes", type=int, default=None, help="episodes per cell (default max(2, 25 x budget))")
     ap.add_argument("--out", type=Path, default=Path("outputs/table1"))
     ap.add_argument("--data", type=Path, default=Path("data/open_drawer"))
     ap.add_argument("--rows", nargs="+", default=list(ROWS), choices=list(ROWS))
     ap.add_argument("--conditions", nargs="+", default=list(CONDITIONS), choices=list(CONDITIONS))
     args = ap.parse_args(argv)
     start = time.perf_counter()
-    eval_episodes = max(2, round(25 * args.budget))
+    eval_episodes = args.eval_episodes or max(2, round(25 * args.budget))
     select_episodes = max(2, round(DEMOS * args.budget))
     out = args.out / f"budget_{args.budget:g}"
 
