@@ -5,6 +5,7 @@ Per-control-step OSC deltas drive it (the expert and the recorder); `keyframe_en
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -69,7 +70,6 @@ class CabinetWorld(ManipulationEnv):
         self.episode = episode or draw_episode(0)
         self.image_size = image_size
         self.fast_render = fast_render
-        self._cabinet_xml_path: str | None = None
         super().__init__(
             robots="Panda",
             controller_configs=_panda_osc_config(),
@@ -94,9 +94,12 @@ class CabinetWorld(ManipulationEnv):
         arena = TableArena(table_full_size=table_size, table_offset=(0.0, 0.0, TABLE_TOP_Z))
         arena.set_origin([0, 0, 0])
         add_static_cameras(arena)
-        self._cabinet_xml_path = write_cabinet_xml(self.episode.cabinet)
-        self.cabinet = MujocoXMLObject(self._cabinet_xml_path, name="cabinet", joints=None, obj_type="all",
-                                       duplicate_collision_geoms=True)
+        xml_path = write_cabinet_xml(self.episode.cabinet)
+        try:  # robosuite parses the file here; every reset writes a new one, so none is kept
+            self.cabinet = MujocoXMLObject(xml_path, name="cabinet", joints=None, obj_type="all",
+                                           duplicate_collision_geoms=True)
+        finally:
+            os.remove(xml_path)
         self.model = ManipulationTask(mujoco_arena=arena, mujoco_robots=[robot.robot_model],
                                       mujoco_objects=[self.cabinet])
 
