@@ -124,14 +124,19 @@ def test_tiny_model_overfits_and_uses_language():
     assert torch.equal(action[:, 7:], batch[schema.ACTION_KEY][:, 7:])
 
 
-def test_row_decoding_matches_all_patch_decoding():
-    """The training path (fine head at chosen rows) and the inference path (every patch) agree."""
+def _seeded_net_and_grid():
+    """A tiny eval-mode network and a random 2-sample grid (64 patches) with about half of them hidden."""
     torch.manual_seed(0)
-    cfg = tiny_network_config()
-    net = PerAct3DNetwork(cfg).eval()
+    net = PerAct3DNetwork(tiny_network_config()).eval()
     vox = Voxelizer((0, 0, 0, 1, 1, 1), 20, 5)(torch.rand(2, 400, 3), torch.rand(2, 400, 3) * 2 - 1)
     hidden = torch.rand(2, 64) < 0.5
     visible = ~hidden[vox.patch_sample, vox.patch_id]
+    return net, vox, hidden, visible
+
+
+def test_row_decoding_matches_all_patch_decoding():
+    """The training path (fine head at chosen rows) and the inference path (every patch) agree."""
+    net, vox, hidden, visible = _seeded_net_and_grid()
     args = (vox.patch_features, vox.patch_sample, vox.patch_id, visible, hidden, torch.randn(2, 4), ["a b", "c"])
     target = torch.tensor([vox.patch_id[0].item(), 7])  # an occupied patch and (likely) an empty one
     with torch.no_grad():
@@ -143,12 +148,7 @@ def test_row_decoding_matches_all_patch_decoding():
 
 def test_coarse_outputs_equal_the_naive_decoder():
     """The factorized coarse path equals head(q + attention(q)) + q . dynamic, with q built explicitly."""
-    torch.manual_seed(0)
-    cfg = tiny_network_config()
-    net = PerAct3DNetwork(cfg).eval()
-    vox = Voxelizer((0, 0, 0, 1, 1, 1), 20, 5)(torch.rand(2, 400, 3), torch.rand(2, 400, 3) * 2 - 1)
-    hidden = torch.rand(2, 64) < 0.5
-    visible = ~hidden[vox.patch_sample, vox.patch_id]
+    net, vox, hidden, visible = _seeded_net_and_grid()
     seen = {}
     net.layers[-1].register_forward_hook(lambda m, i, o: seen.__setitem__("z", o))
     net.patch_embed.register_forward_hook(lambda m, i, o: seen.__setitem__("tok", o))
