@@ -127,7 +127,11 @@ def demo_frames(demo) -> list[dict]:
 def sigint_deferred():
     """Hold SIGINT while an episode is written, then deliver it."""
     pending = []
-    previous = signal.signal(signal.SIGINT, lambda *_: pending.append(True))
+    previous = signal.getsignal(signal.SIGINT)
+    if previous is signal.SIG_IGN:  # started with SIGINT ignored (e.g. `cmd &` in a script): keep it so
+        yield
+        return
+    signal.signal(signal.SIGINT, lambda *_: pending.append(True))
     try:
         yield
     finally:

@@ -113,7 +113,9 @@ def test_killed_mid_episode_keeps_finished_episodes(tmp_path, sig):
     root = tmp_path / "ds"
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     cmd = [sys.executable, "-m", "conversion.record", *_args(root, "--episodes", "3", "--seed", "10")]
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    # a shell that starts this test in the background hands its children SIGINT ignored: give it back
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     info = root / "meta" / "info.json"
     deadline = time.time() + 240
     while time.time() < deadline:  # wait for the first finished episode, then kill during the second
