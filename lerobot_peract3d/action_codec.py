@@ -1,7 +1,10 @@
 """The 9-D keyframe action <-> PerAct's discrete targets, and back from the network's argmaxes.
 
 Action layout (schema.ACTION_NAMES): x, y, z (world m), qx, qy, qz, qw, gripper_open, ignore_collision.
-Targets: the voxel containing the position, three euler-xyz angles in `resolution_deg` bins (72 of 5 deg),
+Targets: the voxel containing the position, three euler-xyz angles rounded to the nearest of 72 `resolution_deg`
+bins centred on multiples of 5 deg (PerAct's rounding: grasps are often axis-aligned, e.g. roll 180 deg, and
+flooring put those on a bin edge, where noise flips the class) of the grasp's canonical mirror
+(`gripper_symmetry`),
 gripper open (2 classes), ignore collision (2 classes). Euler conversions go through scipy's Rotation; they
 are off the hot path (a handful of rows per batch).
 """
@@ -16,6 +19,7 @@ from scipy.spatial.transform import Rotation
 from torch import Tensor
 
 from lerobot_peract3d import schema
+from lerobot_peract3d.gripper_symmetry import canonical_grasp
 
 _QUAT_NORM_TOLERANCE = 0.1  # |q| outside [0.9, 1.1] is a bug upstream, not rounding
 
@@ -79,8 +83,9 @@ class ActionCodec:
         voxel = torch.floor((action[:, :3].double() - lo) / res).long().clamp_(0, self.grid - 1)  # (B, 3)
         flat = (voxel[:, 0] * self.grid + voxel[:, 1]) * self.grid + voxel[:, 2]
         quat = normalize_quaternion(action[:, 3:7].detach().double().cpu().numpy())
-        euler = Rotation.from_quat(quat).as_euler("xyz", degrees=True) % 360.0  # (B, 3) in [0, 360)
-        bins = np.floor(euler / self.resolution_deg).astype(np.int64) % self.num_rotation_bins
+        rot = canonical_grasp(Rotation.from_quat(quat))  # the gripper's half-turn symmetry: one branch
+        euler = rot.as_euler("xyz", degrees=True) % 360.0  # (B, 3) in [0, 360)
+        bins = np.round(euler / self.resolution_deg).astype(np.int64) % self.num_rotation_bins
         return ActionTargets(
             voxel=voxel, flat_index=flat,
             rotation=torch.from_numpy(bins).to(dev),
@@ -95,7 +100,7 @@ class ActionCodec:
 
     def bins_to_quaternion(self, bins: Tensor) -> Tensor:
         """(B, 3) euler-xyz bins -> (B, 4) unit xyzw quaternions (w >= 0) at the bin centres."""
-        deg = (bins.detach().cpu().double().numpy() + 0.5) * self.resolution_deg
+        deg = bins.detach().cpu().double().numpy() * self.resolution_deg
         quat = normalize_quaternion(Rotation.from_euler("xyz", deg, degrees=True).as_quat())
         return torch.from_numpy(quat).float().to(bins.device)
 

@@ -6,6 +6,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from lerobot_peract3d import schema
+from lerobot_peract3d.action_codec import ActionCodec
 from lerobot_peract3d.geometry import depth_to_world_points, valid_depth_mask
 from lerobot_peract3d.sim.cabinet import spec_for
 from lerobot_peract3d.sim.cameras import InvalidFrameError, validate_frame
@@ -105,9 +106,13 @@ def test_expert_opens_and_keyframe_replay_opens(world, condition, drawer, seed):
     # the keyframe action at a keyframe's predecessor is that keyframe's pose
     k0 = demo.keyframes[0]
     np.testing.assert_allclose(actions[k0 - 1, :3], demo.states[k0, :3])
+    # replayed as the policy would act: through the codec (1 cm voxel centres, 5 deg bins of the grasp's
+    # canonical mirror), the env reaching the nearer mirror
+    codec = ActionCodec()
+    t = codec.encode(torch.from_numpy(demo.keyframe_actions()).float())
     world.reset_episode(demo.episode)
     gripper_open = True
-    for a in demo.keyframe_actions():
+    for a in codec.decode(t.voxel, t.rotation, t.gripper, t.collision).numpy():
         gripper_open = execute_keyframe(world, a, gripper_open)
     assert world.drawer_opening(drawer) > SUCCESS_OPENING_M
 

@@ -6,7 +6,8 @@ the gripper is set, then the cameras render the next observation.
 
 Input handling (documented, never a crash inside MuJoCo): a non-finite action or a quaternion whose norm is
 not within [0.5, 2] raises ValueError; other quaternions are normalized; positions outside the workspace
-bounds are clamped to them; gripper_open and ignore_collision are thresholded at 0.5. ignore_collision is
+bounds are clamped to them; gripper_open and ignore_collision are thresholded at 0.5; of a grasp and its
+half-turn mirror about the approach axis (the same grasp for the parallel gripper), the nearer is reached. ignore_collision is
 accepted for PerAct compatibility: the straight-line path does not plan around obstacles, so it has no effect.
 """
 
@@ -17,6 +18,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from lerobot_peract3d import schema
+from lerobot_peract3d.gripper_symmetry import nearest_mirror
 from lerobot_peract3d.sim.cameras import render_cameras
 from lerobot_peract3d.sim.motion import GRIPPER_CLOSE, GRIPPER_OPEN, move_to, set_gripper
 from lerobot_peract3d.sim.world import CabinetWorld, draw_episode
@@ -43,6 +45,7 @@ def check_action(action) -> tuple[np.ndarray, Rotation, bool]:
 def execute_keyframe(world: CabinetWorld, action, gripper_open: bool) -> bool:
     """Move to the keyframe's pose with the gripper as it is, then set the gripper. Returns the new state."""
     pos, rot, want_open = check_action(action)
+    rot = nearest_mirror(rot, world.grip_pose()[1])  # the same grasp, by the shorter wrist turn
     move_to(world, pos, rot, GRIPPER_OPEN if gripper_open else GRIPPER_CLOSE)
     if want_open != gripper_open:
         set_gripper(world, GRIPPER_OPEN if want_open else GRIPPER_CLOSE)
