@@ -1,7 +1,7 @@
 """Record scripted drawer-opening demos into a LeRobotDataset v3 (RGB, metric depth, calibration, keyframes).
 
     python -m conversion.record --repo-id local/open_drawer --root data/open_drawer --episodes 10 \\
-        --condition open_drawer --drawer random --seed 0
+        --condition open_drawer --drawer random --seed 0 [--frames keyframes --every 10]
 
 Only successful demos are saved; failed attempts are counted and reported. Each episode is simulated in memory
 and then written in one short step (create/resume, add_frame, save_episode, finalize), so an interrupt or a kill
@@ -27,6 +27,7 @@ from lerobot_peract3d import schema
 from lerobot_peract3d.keyframes import next_keyframe_index
 
 MAX_ATTEMPTS_PER_EPISODE = 5
+FRAME_MODES = ("all", "keyframes")
 EPISODE_LABELS = ("episode.seed", "episode.condition", "episode.drawer")  # condition/drawer as schema indices
 
 
@@ -45,6 +46,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--drawer", default="random", help="top, middle, bottom, or random (drawn per seed)")
     ap.add_argument("--seed", type=int, default=0, help="first episode seed (each attempt uses the next one)")
     ap.add_argument("--resume", action="store_true", help="append to the dataset at --root")
+    ap.add_argument("--frames", choices=FRAME_MODES, default="all",
+                    help="all: every control step; keyframes: PerAct's replay, the keyframes plus every --every-th frame")
+    ap.add_argument("--every", type=int, default=10,
+                    help="with --frames keyframes: also keep every N-th frame (PerAct's demo augmentation)")
     ap.add_argument("--video", action="store_true", help="store RGB as video (depth stays lossless float32 images)")
     ap.add_argument("--push-to-hub", action="store_true", help="push with LeRobot's push_to_hub when done")
     ap.add_argument("--private", action="store_true", help="with --push-to-hub: make the Hub repo private")
@@ -60,6 +65,8 @@ def check_args(args: argparse.Namespace) -> None:
         raise RecordError(f"--episodes must be at least 1, got {args.episodes}")
     if not 0 <= args.seed < schema.EVAL_SEED_OFFSET:
         raise RecordError(f"--seed must be in [0, {schema.EVAL_SEED_OFFSET}): seeds from {schema.EVAL_SEED_OFFSET} on are evaluation's")
+    if args.every < 1:
+        raise RecordError(f"--every must be at least 1, got {args.every}")
     if args.root is None:
         from lerobot.utils.constants import HF_LEROBOT_HOME
 
@@ -74,6 +81,10 @@ def check_args(args: argparse.Namespace) -> None:
             check_schema(root)
         except SchemaError as e:
             raise RecordError(f"--resume: {e}") from e
+        kept = frame_selection(root)
+        if kept != (args.frames, args.every if args.frames == "keyframes" else None):
+            raise RecordError(f"--resume: {root} keeps frames {kept}; pass --frames {kept[0]}"
+                              + (f" --every {kept[1]}" if kept[1] else ""))
     elif root.exists():
         raise RecordError(f"--root {root} already exists; pass --resume to append to it (nothing was overwritten)")
 
@@ -87,8 +98,25 @@ def dataset_features(use_videos: bool) -> dict:
 
 
 
-def write_metadata(root: Path, use_videos: bool) -> None:
-    meta = {"schema": SCHEMA_NAME, "version": SCHEMA_VERSION, "workspace_bounds": list(schema.WORKSPACE_BOUNDS),
+def frame_selection(root: Path) -> tuple[str, int | None]:
+    """(frames mode, every) a dataset was recorded with (datasets from before the option kept all frames)."""
+    meta = json.loads((root / METADATA_FILE).read_text())
+    return meta.get("frames", "all"), meta.get("every")
+
+
+def kept_frames(demo, frames: str, every: int) -> list[int]:
+    """Frame indices to store: all, or PerAct's replay (the first frame, every keyframe, every N-th frame).
+
+    Evaluation observes the arm at rest at a keyframe; with all frames, ~95% of the rows are mid-motion and the
+    settled rows just before a keyframe look like the keyframe itself but target it instead of the next one.
+    """
+    if frames == "all":
+        return list(range(demo.num_frames))
+    return sorted({0, *demo.keyframes, *range(0, demo.num_frames, every)})
+
+
+def write_metadata(root: Path, use_videos: bool, frames: str = "all", every: int | None = None) -> None:
+    meta = {"frames": frames, "every": every if frames == "keyframes" else None,"schema": SCHEMA_NAME, "version": SCHEMA_VERSION, "workspace_bounds": list(schema.WORKSPACE_BOUNDS),
             "cameras": list(schema.CAMERAS), "conditions": list(schema.CONDITIONS), "drawers": list(schema.DRAWERS),
             "rgb_video": use_videos, "depth_unit": "m", "extrinsics": "camera-to-world, OpenCV axes, row-major 4x4",
             "intrinsics": "row-major 3x3, pixel (u, v) = (column, row)"}
@@ -97,8 +125,13 @@ def write_metadata(root: Path, use_videos: bool) -> None:
     tmp.replace(root / METADATA_FILE)
 
 
-def demo_frames(demo) -> list[dict]:
-    """The dataset rows of one demo (numpy, exact dtypes and shapes of the schema)."""
+def demo_frames(demo, keep: list[int] | None = None) -> list[dict]:
+    """The dataset rows of one demo's frames `keep` (default all), numpy in the schema's dtypes and shapes.
+
+    `keyframe.next_index` counts in stored rows, so it stays a valid index into the episode when frames are left out.
+    """
+    keep = list(range(demo.num_frames)) if keep is None else keep
+    row_of = {t: i for i, t in enumerate(keep)}
     actions = demo.frame_actions()
     is_kf = np.zeros(demo.num_frames, np.int64)
     is_kf[demo.keyframes] = 1
@@ -106,10 +139,10 @@ def demo_frames(demo) -> list[dict]:
     labels = {"episode.seed": demo.episode.seed, "episode.condition": schema.CONDITIONS.index(demo.episode.condition),
               "episode.drawer": schema.DRAWERS.index(demo.episode.drawer)}
     rows = []
-    for t in range(demo.num_frames):
+    for t in keep:
         row = {schema.STATE_KEY: demo.states[t], schema.ACTION_KEY: actions[t],
                schema.IS_KEYFRAME_KEY: np.array([is_kf[t]], np.int64),
-               schema.NEXT_KEYFRAME_KEY: np.array([nxt[t]], np.int64),
+               schema.NEXT_KEYFRAME_KEY: np.array([row_of[nxt[t]]], np.int64),
                schema.CONTROLLER_KEY: demo.commands[t].astype(np.float32),
                "task": schema.instruction(demo.episode.drawer)}
         for key, value in labels.items():
@@ -143,13 +176,13 @@ def sigint_deferred():
 def write_episode(args: argparse.Namespace, demo, first: bool) -> None:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    rows = demo_frames(demo)
+    rows = demo_frames(demo, kept_frames(demo, args.frames, args.every))
     with sigint_deferred():
         if first:
             ds = LeRobotDataset.create(args.repo_id, fps=schema.FPS, features=dataset_features(args.video),
                                        root=args.root, robot_type="panda", use_videos=args.video,
                                        image_writer_threads=4)
-            write_metadata(args.root, args.video)
+            write_metadata(args.root, args.video, args.frames, args.every)
         else:
             ds = LeRobotDataset.resume(args.repo_id, root=args.root, image_writer_threads=4)
         for row in rows:
@@ -184,7 +217,7 @@ def record(args: argparse.Namespace) -> dict:
             write_episode(args, demo, first)
             first = False
             recorded += 1
-            frames += demo.num_frames
+            frames += len(kept_frames(demo, args.frames, args.every))
             bar.update(1)
     except KeyboardInterrupt:
         print(f"\ninterrupted: {recorded} finished episodes are saved; continue with --resume", file=sys.stderr)

@@ -63,10 +63,11 @@ def test_read_back_matches_live_simulation(recorded, world):
         assert np.mean(np.abs(rgb.astype(int) - live[cam].rgb.astype(int))) < 2.0, cam
 
 
-def test_actions_point_at_the_next_keyframe(recorded):
+def check_actions_point_at_the_next_keyframe(root, stride: int = 7) -> None:
+    """Every `stride`-th row's action is the state of the row its keyframe.next_index names."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    ds = LeRobotDataset(REPO, root=recorded, depth_output_unit="m")
+    ds = LeRobotDataset(REPO, root=root, depth_output_unit="m")
     cols = ds.hf_dataset.with_format("numpy")
     state = np.stack(cols[schema.STATE_KEY])
     action = np.stack(cols[schema.ACTION_KEY])
@@ -78,11 +79,37 @@ def test_actions_point_at_the_next_keyframe(recorded):
         rows = np.flatnonzero(episode == e)  # next_index counts frames within the episode
         kf = frame[rows][is_kf[rows] == 1]
         assert 4 <= len(kf) <= schema.MAX_KEYFRAMES
-        for t in rows[::7]:
+        for t in rows[::stride]:
             target = rows[0] + nxt[t]
             np.testing.assert_allclose(action[t, :7], state[target, :7], atol=1e-6)
             assert nxt[t] > frame[t] or frame[t] >= kf[-1]
     assert set(np.unique(action[:, 7])) <= {0.0, 1.0}
+
+
+def test_actions_point_at_the_next_keyframe(recorded):
+    check_actions_point_at_the_next_keyframe(recorded)
+
+
+def test_keyframe_frames_keep_peract_replay(tmp_path, capsys):
+    """--frames keyframes stores the first frame, every keyframe and every N-th frame, with next_index in rows."""
+    root = tmp_path / "kf"
+    assert record.main(_args(root, "--episodes", "1", "--seed", str(RECORDED_SEEDS[0]), "--frames", "keyframes",
+                             "--every", "15")) == 0
+    meta = json.loads((root / record.METADATA_FILE).read_text())
+    assert (meta["frames"], meta["every"]) == ("keyframes", 15)
+    check_actions_point_at_the_next_keyframe(root, stride=1)
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    cols = LeRobotDataset(REPO, root=root).hf_dataset.with_format("numpy")
+    is_kf = np.stack(cols[schema.IS_KEYFRAME_KEY]).reshape(-1)
+    state = np.stack(cols[schema.STATE_KEY])
+    assert 4 <= is_kf.sum() <= schema.MAX_KEYFRAMES and 10 < len(is_kf) < 40
+    # PerAct's time input falls by one step at each stored keyframe: a keyframe row is never mistaken for the
+    # settled rows before it
+    time = state[:, -1]
+    assert np.all(np.diff(time) <= 0) and len(np.unique(time)) == is_kf.sum() + (is_kf[0] == 0)
+    assert record.main(_args(root, "--resume", "--episodes", "1")) == 2  # --frames all into a keyframes dataset
+    assert "pass --frames keyframes --every 15" in capsys.readouterr().err
 
 
 def test_bad_arguments_are_clear(tmp_path, recorded, capsys):
