@@ -3,9 +3,10 @@
 Same objectives and 100^3 output resolution as PerAct, different compute:
 - patchify = one linear map of each 5^3 x 10 patch (what PerAct's 5^3 stride-5 conv computes), applied only
   to the patches that hold points and are not masked; the encoder sees those tokens (padded to the batch max
-  with a key-padding mask) plus one proprio token and the language tokens;
+  with a key-padding mask) plus one proprio token and the language tokens; as in PerAct, the proprio embedding
+  is also added to every patch token and every decoder query;
 - the 64 x 64 latents cross-attend to them (1 head), then 6 self-attention layers (8 heads);
-- an MAE-style decoder: one query per patch (all P^3 = 8000) = positional embedding + content, where content
+- an MAE-style decoder: one query per patch (all P^3 = 8000) = positional embedding + proprio + content, where content
   is the patch's own input token if it was visible, a learned `mask_token` if it was masked, and a learned
   `empty_token` if it was visible but empty. The queries cross-attend to the latents (1 head).
   Outputs are hierarchical, which is what makes a 10^6-voxel output affordable on a CPU:
@@ -21,7 +22,9 @@ Same objectives and 100^3 output resolution as PerAct, different compute:
   occupied patches only (visible or masked). At inference the fine head runs on every patch (exact argmax).
   This replaces PerAct's 100^3 convolutional upsampler, where ~95% of its FLOPs go.
 - rotation (3 x 72), gripper (2) and collision (2) logits come from an MLP over the mean- and max-pooled
-  latents, the proprio embedding and the pooled language.
+  latents, the proprio embedding, the pooled language and, like PerAct's features at its translation
+  heatmap, the decoded feature of the patch holding the next gripper position (the target's in training,
+  the argmax voxel's at inference): the handle's local geometry is what sets the grasp's yaw.
 - attention dropout applies in the encoder and latent layers; the decoder's (B, 8000, 64) attention map is
   left undropped (sampling that mask alone cost ~15% of a CPU training step).
 Sizes: B batch, V occupied patches in the batch, N visible tokens per sample (padded), L language tokens.
@@ -174,7 +177,7 @@ class PerAct3DNetwork(nn.Module):
         self.occupancy_head = nn.Linear(d, p3)
         self.rgb_head = nn.Linear(d, p3 * 3)
         self.action_mlp = nn.Sequential(
-            nn.Linear(2 * dl + 2 * d, cfg.head_hidden_dim), nn.GELU(),
+            nn.Linear(2 * dl + 3 * d, cfg.head_hidden_dim), nn.GELU(),
             nn.Linear(cfg.head_hidden_dim, cfg.head_hidden_dim), nn.GELU(),
             nn.Linear(cfg.head_hidden_dim, 3 * cfg.rotation_bins + 4),
         )
@@ -196,11 +199,13 @@ class PerAct3DNetwork(nn.Module):
         tok = self.patch_embed(patch_features[rows].flatten(1))  # (Nv, d) content of each visible patch
         slot, _, n_max = _pack(s, b)
         patches = torch.zeros(b, n_max, d, device=dev, dtype=tok.dtype)  # (B, N, d)
-        patches[s, slot] = tok + self.patch_pos[pid]
+        prop = self.proprio_embed(proprio)[:, None]  # (B, 1, d)
+        # as in PerAct, every patch token carries the proprio (gripper state, time): the phase of the task is
+        # what tells the settled arm's "where next" apart at consecutive keyframes
+        patches[s, slot] = tok + self.patch_pos[pid] + prop[s, 0]
         patch_mask = torch.zeros(b, n_max, dtype=torch.bool, device=dev)
         patch_mask[s, slot] = True
         lang, lang_mask = self.text(texts, dev)  # (B, L, d), (B, L)
-        prop = self.proprio_embed(proprio)[:, None]  # (B, 1, d)
         tokens = self.input_dropout(torch.cat([lang, prop, patches], 1))  # (B, L + 1 + N, d)
         key_mask = torch.cat([lang_mask, torch.ones(b, 1, dtype=torch.bool, device=dev), patch_mask], 1)
 
@@ -218,7 +223,8 @@ class PerAct3DNetwork(nn.Module):
         kind = hidden.long() if hidden is not None else torch.zeros(b, n, dtype=torch.long, device=dev)
         kind = kind.index_put((s, pid), torch.arange(rows.numel(), device=dev) + 2)  # (B, P^3) row of table
         k, v = self.dec_kv(self.dec_norm_kv(z)).chunk(2, -1)  # (B, L_lat, dh) each
-        qp = self.dec_q(table)[kind] + self.dec_q(self.patch_pos)  # (B, P^3, dh) = dec_q(q)
+        # queries carry the proprio too (PerAct's decoder skip-connects its proprio-tiled input features)
+        qp = self.dec_q(table)[kind] + self.dec_q(self.patch_pos) + self.dec_q(prop)  # (B, P^3, dh) = dec_q(q)
         attn = torch.softmax(qp @ k.transpose(1, 2) * k.shape[-1] ** -0.5, -1)  # (B, P^3, L_lat)
         vo = v @ self.dec_out.weight.T  # (B, L_lat, d): values already mapped to the query space
         lang_pool = (lang * lang_mask[..., None]).sum(1) / lang_mask.sum(1, keepdim=True).clamp(min=1)  # (B, d)
@@ -229,21 +235,27 @@ class PerAct3DNetwork(nn.Module):
         dyn_table = (table @ w_dyn).gather(1, kind[..., None].expand(-1, -1, 2))  # (B, P^3, 2)
         coarse = (F.linear(table, w_head)[kind] + self.coarse_head(self.patch_pos)  # head(q)
                   + attn @ (vo @ w_head.T) + self.dec_out.bias @ w_head.T  # head(attention output)
-                  + dyn_table + self.patch_pos @ w_dyn)  # (B, P^3, 2)
+                  + dyn_table + self.patch_pos @ w_dyn  # q . dynamic, content and position parts
+                  + F.linear(prop, w_head) + prop @ w_dyn)  # (B, P^3, 2); the proprio part of q, per sample
 
         def fine(rs: Tensor, ps: Tensor) -> Tensor:
             """Decoded + refined features (R, d) of patches ps of samples rs (rows sorted by sample)."""
             sl, _, r_max = _pack(rs, b)
             a = torch.zeros(b, r_max, attn.shape[-1], device=dev, dtype=attn.dtype)
             a[rs, sl] = attn[rs, ps]
-            y = table[kind[rs, ps]] + self.patch_pos[ps] + (a @ vo)[rs, sl] + self.dec_out.bias  # (R, d)
+            y = table[kind[rs, ps]] + self.patch_pos[ps] + prop[rs, 0] + (a @ vo)[rs, sl] + self.dec_out.bias  # (R, d)
             return self.fine_norm(y + self.fine_mlp(y))
 
+        samples = torch.arange(b, device=dev)
         if offset_patch is None:  # every patch: exact argmax over all voxels at inference
-            y = table[kind] + self.patch_pos + attn @ vo + self.dec_out.bias  # (B, P^3, d)
-            offsets = self.offset_head(self.fine_norm(y + self.fine_mlp(y)))  # (B, P^3, p^3)
+            y = table[kind] + self.patch_pos + prop + attn @ vo + self.dec_out.bias  # (B, P^3, d)
+            y = self.fine_norm(y + self.fine_mlp(y))
+            offsets = self.offset_head(y)  # (B, P^3, p^3)
+            lp = coarse[..., :1].log_softmax(1) + offsets.log_softmax(-1)  # (B, P^3, p^3) log p(voxel)
+            local = y[samples, lp.flatten(1).argmax(-1) // offsets.shape[-1]]  # (B, d) at the chosen voxel's patch
         else:
-            offsets = self.offset_head(fine(torch.arange(b, device=dev), offset_patch))  # (B, p^3)
+            local = fine(samples, offset_patch)  # (B, d) at the target's patch (teacher forcing)
+            offsets = self.offset_head(local)  # (B, p^3)
         occ_voxel = rgb = None
         if recon_rows is not None:
             yr = fine(patch_sample[recon_rows], patch_id[recon_rows])  # (R, d)
@@ -251,7 +263,7 @@ class PerAct3DNetwork(nn.Module):
             rgb = torch.tanh(self.rgb_head(yr)).reshape(recon_rows.numel(), self.cfg.patch**3, 3)  # (R, p^3, 3)
 
         # ---- rotation / gripper / collision from pooled features ----
-        out = self.action_mlp(pooled)  # (B, 3 * bins + 4)
+        out = self.action_mlp(torch.cat([pooled, local], -1))  # (B, 3 * bins + 4)
         nb = self.cfg.rotation_bins
         return NetworkOutput(
             translation_patch=coarse[..., 0], translation_offset=offsets,

@@ -147,19 +147,21 @@ def test_row_decoding_matches_all_patch_decoding():
 
 
 def test_coarse_outputs_equal_the_naive_decoder():
-    """The factorized coarse path equals head(q + attention(q)) + q . dynamic, with q built explicitly."""
+    """The factorized coarse path equals head(q + attention(q)) + q . dynamic, with q = content + position +
+    proprio built explicitly."""
     net, vox, hidden, visible = _seeded_net_and_grid()
     seen = {}
     net.layers[-1].register_forward_hook(lambda m, i, o: seen.__setitem__("z", o))
     net.patch_embed.register_forward_hook(lambda m, i, o: seen.__setitem__("tok", o))
     net.coarse_dynamic.register_forward_hook(lambda m, i, o: seen.__setitem__("dyn", o))
+    proprio = torch.randn(2, 4)
     with torch.no_grad():
-        out = net(vox.patch_features, vox.patch_sample, vox.patch_id, visible, hidden, torch.randn(2, 4),
+        out = net(vox.patch_features, vox.patch_sample, vox.patch_id, visible, hidden, proprio,
                   ["a b", "c"], occupancy=True)
         content = torch.where(hidden[..., None], net.mask_token, net.empty_token)
         rows = visible.nonzero().flatten()
         content[vox.patch_sample[rows], vox.patch_id[rows]] = seen["tok"]
-        q = content + net.patch_pos  # (B, P^3, d)
+        q = content + net.patch_pos + net.proprio_embed(proprio)[:, None]  # (B, P^3, d)
         k, v = net.dec_kv(net.dec_norm_kv(seen["z"])).chunk(2, -1)
         attn = torch.softmax(net.dec_q(q) @ k.transpose(1, 2) / k.shape[-1] ** 0.5, -1)
         y = q + net.dec_out(attn @ v)
