@@ -3,7 +3,8 @@
     python -m benchmarks.table1 --budget 0.05   # a quick run (minutes)
     python -m benchmarks.table1 --budget 1      # the full run
 
-1. records 10 expert demos of `open_drawer` (random drawer, seeds from 0) unless the dataset is there;
+1. records 10 expert demos of `open_drawer` (random drawer, seeds from 0) unless the dataset is there, keeping
+   PerAct's replay: the keyframes and every 10th frame (`conversion.record --frames keyframes`);
 2. trains each row with its `configs/` file (same seed and budget): PerAct (no reconstruction), full and masked
    reconstruction; `--budget` scales the configs' steps;
 3. picks each row's checkpoint as the paper did, by success on the *training* episodes (the recorded seeds,
@@ -22,7 +23,9 @@ import math
 import os
 import subprocess
 import sys
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from lerobot_peract3d.schema import CONDITIONS
@@ -34,6 +37,8 @@ ROWS = {  # row name -> (config file, the paper's Table I row)
 }
 REPO_ID = "local/open_drawer"
 DEMOS = 10
+DEMO_AUGMENTATION_EVERY = 10  # PerAct's demo augmentation: every 10th frame besides the keyframes
+SELECTION_CHECKPOINTS = 2  # checkpoints per row scored on the training episodes
 BIN = Path(sys.executable).parent
 
 
@@ -48,18 +53,21 @@ def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
     return 100 * max(0.0, centre - half), 100 * min(1.0, centre + half)
 
 
-def run(cmd: list[str], log: Path) -> None:
+def run(cmd: list[str], log: Path, threads: int | None = None) -> None:
     """Run one CLI step, its output in `log`; fail loudly with the log's tail."""
     log.parent.mkdir(parents=True, exist_ok=True)
     print(f"$ {' '.join(cmd)}", flush=True)
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    if threads is not None:
+        env["OMP_NUM_THREADS"] = str(threads)
     with open(log, "w") as f:
         rc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=env).returncode
     if rc:
         raise RuntimeError(f"{cmd[0]} failed (exit {rc}); last lines of {log}:\n" + "".join(open(log).readlines()[-30:]))
 
 
-def evaluate(checkpoint: Path, condition: str, episodes: int, out: Path, seed: int, seed_offset: int | None = None) -> list[bool]:
+def evaluate(checkpoint: Path, condition: str, episodes: int, out: Path, seed: int, seed_offset: int | None = None,
+             threads: int | None = None) -> list[bool]:
     """Per-episode successes of one lerobot-eval run (reused if it already ran)."""
     info = out / "eval_info.json"
     if not info.is_file():
@@ -68,7 +76,7 @@ def evaluate(checkpoint: Path, condition: str, episodes: int, out: Path, seed: i
                "--policy.device=cpu", f"--seed={seed}", f"--output_dir={out}"]
         if seed_offset is not None:
             cmd.append(f"--env.seed_offset={seed_offset}")
-        run(cmd, out.with_suffix(".log"))
+        run(cmd, out.with_suffix(".log"), threads)
     metrics = json.loads(info.read_text())["per_task"][0]["metrics"]
     return [bool(s) for s in metrics["successes"]]
 
@@ -79,9 +87,11 @@ def main(argv=None) -> int:
     ap.add_argument("--budget", type=float, default=1.0, help="scales training steps and episodes (1 = full run)")
     ap.add_argument("--eval-episodes", type=int, default=None, help="episodes per cell (default max(2, 25 x budget))")
     ap.add_argument("--out", type=Path, default=Path("outputs/table1"))
-    ap.add_argument("--data", type=Path, default=Path("data/open_drawer"))
+    ap.add_argument("--data", type=Path, default=Path("data/open_drawer_keyframes"))
     ap.add_argument("--rows", nargs="+", default=list(ROWS), choices=list(ROWS))
     ap.add_argument("--conditions", nargs="+", default=list(CONDITIONS), choices=list(CONDITIONS))
+    ap.add_argument("--jobs", type=int, default=2, choices=(1, 2),
+                    help="2: evaluate each row on one thread while the next trains on the other (2-core CPU)")
     args = ap.parse_args(argv)
     start = time.perf_counter()
     eval_episodes = args.eval_episodes or max(2, round(25 * args.budget))
@@ -90,46 +100,78 @@ def main(argv=None) -> int:
 
     if not (args.data / "meta" / "info.json").is_file():
         run([sys.executable, "-m", "conversion.record", "--repo-id", REPO_ID, "--root", str(args.data),
-             "--episodes", str(DEMOS), "--condition", "open_drawer", "--drawer", "random", "--seed", "0"],
-            out / "record.log")
+             "--episodes", str(DEMOS), "--condition", "open_drawer", "--drawer", "random", "--seed", "0",
+             "--frames", "keyframes", "--every", str(DEMO_AUGMENTATION_EVERY)], out / "record.log")
     from conversion.reader import recorded_seeds
+    from conversion.record import frame_selection
+
+    if frame_selection(args.data) != ("keyframes", DEMO_AUGMENTATION_EVERY):
+        raise RuntimeError(f"{args.data} was recorded with frames {frame_selection(args.data)}; the configs train on "
+                           f"PerAct's replay (--frames keyframes --every {DEMO_AUGMENTATION_EVERY}): remove it or "
+                           "pass another --data")
 
     train_seeds = recorded_seeds(args.data)
 
     results = {}
-    for row in args.rows:
+
+    def evaluate_row(row: str, steps: int, workers: int = 1) -> None:
         config_path, paper = ROWS[row]
-        cfg = json.loads(Path(config_path).read_text())
-        steps = max(10, round(cfg["steps"] * args.budget))
-        save_freq = max(5, steps // 4)
-        train_dir = out / Path(config_path).stem / "train"
-        checkpoints_dir = train_dir / "checkpoints"
-        if not (checkpoints_dir / f"{steps:06d}").is_dir():
-            if train_dir.exists():
-                raise RuntimeError(f"{train_dir} holds an unfinished run: remove it or resume it with lerobot-train")
-            run([str(BIN / "lerobot-train"), f"--config_path={config_path}", f"--dataset.root={args.data}",
-                 f"--dataset.repo_id={REPO_ID}", f"--steps={steps}", f"--save_freq={save_freq}",
-                 f"--output_dir={train_dir}"], train_dir.with_suffix(".log"))
+        stem = Path(config_path).stem
+        checkpoints_dir = out / stem / "train" / "checkpoints"
         # the paper's model selection: best success on the training episodes
         candidates = sorted(p for p in checkpoints_dir.iterdir() if p.name.isdigit())
-        scored = []
-        for ckpt in candidates:
-            ok = evaluate(ckpt / "pretrained_model", "open_drawer", select_episodes,
-                          out / Path(config_path).stem / f"select_{ckpt.name}", seed=train_seeds[0], seed_offset=0)
-            scored.append((sum(ok), int(ckpt.name), ckpt))
+        with ThreadPoolExecutor(workers) as pool:  # each lerobot-eval is its own process
+            runs = [pool.submit(evaluate, ckpt / "pretrained_model", "open_drawer", select_episodes,
+                                out / stem / f"select_{ckpt.name}", seed=train_seeds[0], seed_offset=0,
+                                threads=threads) for ckpt in candidates]
+        scored = [(sum(r.result()), int(ckpt.name), ckpt) for r, ckpt in zip(runs, candidates)]
         best_success, best_step, best = max(scored)
         print(f"{row}: checkpoint step {best_step} chosen, {best_success}/{select_episodes} on training episodes "
               f"(of {[(s, n) for n, s, _ in scored]})", flush=True)
         cells = {}
+        with ThreadPoolExecutor(workers) as pool:  # each lerobot-eval is its own process
+            runs = {c: pool.submit(evaluate, best / "pretrained_model", c, eval_episodes, out / stem / f"eval_{c}",
+                                   seed=1000, threads=threads) for c in args.conditions}
         for condition in args.conditions:
-            ok = evaluate(best / "pretrained_model", condition, eval_episodes,
-                          out / Path(config_path).stem / f"eval_{condition}", seed=1000)
+            ok = runs[condition].result()
             lo, hi = wilson(sum(ok), len(ok))
             cells[condition] = {"successes": sum(ok), "episodes": len(ok), "pc_success": 100 * sum(ok) / len(ok),
                                 "wilson95": [round(lo, 1), round(hi, 1)],
                                 "paper": paper[CONDITIONS.index(condition)]}
         results[row] = {"config": config_path, "steps": steps, "chosen_step": best_step,
                         "selection": {str(n): s for s, n, _ in scored}, "cells": cells}
+
+    # with --jobs 2, row i is evaluated (one thread) while row i+1 trains (one thread): on 2 cores that beats
+    # running each step on both, since a second torch thread buys only ~1.3x
+    threads = 1 if args.jobs > 1 else None
+    pending: list[threading.Thread] = []
+    for row in args.rows:
+        config_path, _ = ROWS[row]
+        cfg = json.loads(Path(config_path).read_text())
+        steps = max(10, round(cfg["steps"] * args.budget))
+        save_freq = max(5, steps // SELECTION_CHECKPOINTS)
+        train_dir = out / Path(config_path).stem / "train"
+        if not (train_dir / "checkpoints" / f"{steps:06d}").is_dir():
+            if train_dir.exists():
+                raise RuntimeError(f"{train_dir} holds an unfinished run: remove it or resume it with lerobot-train")
+            run([str(BIN / "lerobot-train"), f"--config_path={config_path}", f"--dataset.root={args.data}",
+                 f"--dataset.repo_id={REPO_ID}", f"--steps={steps}", f"--save_freq={save_freq}",
+                 f"--output_dir={train_dir}"], train_dir.with_suffix(".log"), threads)
+        while len(pending) >= args.jobs - 1 and pending:
+            pending.pop(0).join()
+        last = row == args.rows[-1]  # nothing trains beside the last row's evaluation: it gets every job
+        job = threading.Thread(target=evaluate_row, args=(row, steps, args.jobs if last else 1))
+        job.start()
+        if args.jobs > 1:
+            pending.append(job)
+        else:
+            job.join()
+    for job in pending:
+        job.join()
+    missing = [row for row in args.rows if row not in results]
+    if missing:
+        raise RuntimeError(f"evaluation failed for {missing}: see the lerobot-eval logs under {out}")
+    results = {row: results[row] for row in args.rows}
 
     table = markdown(results, args.conditions)
     print("\n" + table)

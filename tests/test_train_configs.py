@@ -42,7 +42,7 @@ def test_table1_configs_parse_and_share_hyperparameters():
     for name, cfg in cfgs.items():
         assert isinstance(cfg.policy, PerAct3DConfig)
         assert cfg.policy.reconstruction == CONFIGS[name]
-        assert cfg.dataset.repo_id == "local/open_drawer" and cfg.dataset.root == "data/open_drawer"
+        assert cfg.dataset.repo_id == "local/open_drawer" and cfg.dataset.root == "data/open_drawer_keyframes"
         assert cfg.dataset.depth_output_unit == "m"
         assert cfg.policy.device == "cpu" and cfg.policy.push_to_hub is False and cfg.wandb.enable is False
         assert cfg.num_workers in (0, 1) and cfg.env_eval_freq == 0
