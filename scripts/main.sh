@@ -11,12 +11,11 @@ rm -rf "$DATA" "$TRAIN" "$EVAL"
 
 echo "== 1/3 record $EPISODES expert demos"
 .venv/bin/python -m conversion.record --repo-id local/demo --root "$DATA" --episodes "$EPISODES" \
-  --condition open_drawer --drawer random --seed 0
+  --condition open_drawer --drawer random --seed 0 --frames keyframes --every 10
 
-echo "== 2/3 train peract3d for $STEPS steps"
-.venv/bin/lerobot-train --policy.type=peract3d --dataset.repo_id=local/demo --dataset.root="$DATA" \
-  --dataset.depth_output_unit=m --policy.device=cpu --policy.push_to_hub=false --wandb.enable=false \
-  --steps="$STEPS" --batch_size=4 --num_workers=0 --log_freq=10 --save_freq="$STEPS" --output_dir="$TRAIN"
+echo "== 2/3 train peract3d (the masked-reconstruction row's config) for $STEPS steps"
+.venv/bin/lerobot-train --config_path=configs/masked_reconstruction.json --dataset.repo_id=local/demo \
+  --dataset.root="$DATA" --steps="$STEPS" --batch_size=4 --log_freq=10 --save_freq="$STEPS" --output_dir="$TRAIN"
 
 echo "== 3/3 evaluate on $EVAL_EPISODES episodes"
 .venv/bin/lerobot-eval --policy.path="$TRAIN/checkpoints/last/pretrained_model" --env.type=robosuite_drawer \

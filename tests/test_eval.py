@@ -93,3 +93,25 @@ def test_two_process_training_on_cpu(recorded_dataset, tmp_path):
     assert r.returncode == 0, log[-4000:]
     assert "Effective batch size: 2 x 2 = 4" in log
     assert (out / "checkpoints" / "000003" / "pretrained_model" / "model.safetensors").is_file()
+
+
+def test_keyframe_errors_name_the_first_failing_step():
+    import numpy as np
+    from scipy.spatial.transform import Rotation
+
+    from benchmarks.keyframe_errors import first_failure, step_errors
+    from lerobot_peract3d.gripper_symmetry import HALF_TURN
+
+    grasp = Rotation.from_euler("xyz", [180, -60, 10], degrees=True)
+    expert = np.r_[0.1, 0.0, 1.0, grasp.as_quat(), 1.0, 0.0]
+    mirrored = expert.copy()
+    mirrored[3:7] = (grasp * HALF_TURN).as_quat()  # the same grasp for a parallel gripper
+    mirrored[0] += 0.01
+    e = step_errors(mirrored, expert)
+    assert abs(e["position_cm"] - 1.0) < 1e-6 and e["rotation_deg"] < 1e-4 and e["gripper_ok"]
+    off = expert.copy()
+    off[1] += 0.05
+    off[7] = 0.0
+    steps = [e, step_errors(off, expert)]
+    assert first_failure(steps, ["pregrasp", "grasp"]) == "step 1 (grasp): position+gripper"
+    assert first_failure(steps[:1], ["pregrasp"]) is None

@@ -1,0 +1,119 @@
+"""Where a policy's episodes go wrong: its keyframe actions against the expert's, step by step, per condition.
+
+    python -m benchmarks.keyframe_errors --checkpoint <run>/checkpoints/last/pretrained_model \\
+        --episodes 5 [--conditions open_drawer small_body] [--seed-offset 100000] [--out errors.json]
+
+For each episode (the eval seeds lerobot-eval uses: seed offset + i), the expert first solves it without
+rendering; then the policy acts in the keyframe env from the same start. At each step the policy's action is
+compared with the expert's keyframe of that index: position error (cm), rotation error (deg, up to the gripper's
+half-turn symmetry), gripper command. The first step off by more than 2 cm or 10 deg, or with the wrong gripper,
+names the failure (e.g. "step 1 (grasp): position"). After a deviation the expert's later keyframes no longer
+describe the scene, so only the steps up to the first failure are summarized.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import torch
+from scipy.spatial.transform import Rotation
+
+from lerobot_peract3d import schema
+from lerobot_peract3d.gripper_symmetry import nearest_mirror
+
+POSITION_TOLERANCE_CM = 2.0
+ROTATION_TOLERANCE_DEG = 10.0
+
+
+def step_errors(action: np.ndarray, expert: np.ndarray) -> dict:
+    """One policy action against the expert's keyframe action (both 9-D)."""
+    want = Rotation.from_quat(expert[3:7])
+    got = nearest_mirror(Rotation.from_quat(action[3:7]), want)
+    return {"position_cm": float(np.linalg.norm(action[:3] - expert[:3]) * 100),
+            "rotation_deg": float(np.degrees((got * want.inv()).magnitude())),
+            "gripper_ok": bool((action[7] >= 0.5) == (expert[7] >= 0.5))}
+
+
+def first_failure(steps: list[dict], names: list[str]) -> str | None:
+    for i, e in enumerate(steps):
+        what = [k for k, bad in (("position", e["position_cm"] > POSITION_TOLERANCE_CM),
+                                 ("rotation", e["rotation_deg"] > ROTATION_TOLERANCE_DEG),
+                                 ("gripper", not e["gripper_ok"])) if bad]
+        if what:
+            return f"step {i} ({names[i] if i < len(names) else 'extra'}): {'+'.join(what)}"
+    return None
+
+
+def run_episode(env, policy, pre, post, seed: int) -> dict:
+    from lerobot.envs.utils import preprocess_observation
+
+    from lerobot_peract3d.sim.demo import record_demo
+
+    obs, info = env.reset(seed=seed)
+    demo = record_demo(env.world, env.world.episode, render=False)
+    expert = demo.keyframe_actions()  # (K, 9)
+    obs, info = env.reset(seed=seed)
+    steps, success = [], False
+    for k in range(env.max_keyframes):
+        batch = preprocess_observation(obs)
+        batch["task"] = [env.task_description]
+        policy.reset()
+        with torch.inference_mode():
+            action = post(policy.select_action(pre(batch))).numpy().reshape(-1)
+        if k < len(expert):
+            steps.append(step_errors(action, expert[k]))
+        obs, _, success, truncated, info = env.step(action)
+        if success or truncated:
+            break
+    names = ["pregrasp", "grasp", "close", "pull", "release", "retreat"]  # the expert's usual keyframes
+    failure = None if success else (first_failure(steps, names) or "no step off tolerance: the drawer did not open")
+    return {"seed": seed, "drawer": info.get("drawer", env.world.episode.drawer), "success": bool(success),
+            "expert_success": bool(demo.success), "failure": failure, "steps": steps}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.keyframe_errors", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--checkpoint", type=Path, required=True, help="a pretrained_model folder")
+    ap.add_argument("--episodes", type=int, default=5)
+    ap.add_argument("--conditions", nargs="+", default=list(schema.CONDITIONS), choices=list(schema.CONDITIONS))
+    ap.add_argument("--seed", type=int, default=1000, help="lerobot-eval's --seed (table1 evaluates from 1000)")
+    ap.add_argument("--seed-offset", type=int, default=schema.EVAL_SEED_OFFSET)
+    ap.add_argument("--out", type=Path, default=None, help="write every episode's errors here as JSON")
+    args = ap.parse_args(argv)
+
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from lerobot_peract3d.modeling_peract3d import PerAct3DPolicy
+    from lerobot_peract3d.sim.keyframe_env import DrawerKeyframeEnv
+
+    policy = PerAct3DPolicy.from_pretrained(args.checkpoint)
+    policy.eval()
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(args.checkpoint))
+    report = {}
+    print("| condition | success | first failure (count) | mean position error at step 0 / 1 (cm) |")
+    print("|---|---|---|---|")
+    for condition in args.conditions:
+        env = DrawerKeyframeEnv(condition=condition, seed_offset=args.seed_offset)
+        try:
+            episodes = [run_episode(env, policy, pre, post, args.seed + i) for i in range(args.episodes)]
+        finally:
+            env.close()
+        report[condition] = episodes
+        failures = Counter(e["failure"] for e in episodes if e["failure"])
+        first = [np.mean([e["steps"][k]["position_cm"] for e in episodes if len(e["steps"]) > k] or [np.nan])
+                 for k in (0, 1)]
+        print(f"| {condition} | {sum(e['success'] for e in episodes)}/{len(episodes)} | "
+              f"{'; '.join(f'{f} ({n})' for f, n in failures.most_common()) or '-'} | "
+              f"{first[0]:.1f} / {first[1]:.1f} |", flush=True)
+    if args.out:
+        args.out.write_text(json.dumps(report, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
