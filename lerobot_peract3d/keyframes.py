@@ -20,7 +20,7 @@ def find_keyframes(joint_vel: np.ndarray, gripper_open: np.ndarray, eef_pos: np.
     """Indices of keyframes in one demo.
 
     joint_vel (T, J), gripper_open (T,) in {0, 1}; optional eef_pos (T, 3) and eef_quat (T, 4) merge the
-    bursts the rule fires while the arm rests at one pose.
+    bursts the rule fires while the arm rests at one pose, and move each gripper change to the end of its rest.
     Rule (PerAct): frame i > 0 is a keyframe if the gripper state changed at i, or i is the last frame, or the
     arm stopped (all joint velocities near zero, gripper unchanged over i-2..i+1, not the second-to-last
     frame, at least STOP_COOLDOWN frames since the last stop). If the last two are adjacent, the earlier goes.
@@ -53,6 +53,16 @@ def find_keyframes(joint_vel: np.ndarray, gripper_open: np.ndarray, eef_pos: np.
             eef_quat is None or _quat_angle(eef_quat[k], eef_quat[prev]) < MERGE_ROT_RAD)
         if not (same_pose and grip[k] == grip[prev]):
             merged.append(k)
+    # a gripper change's keyframe moves to the last frame of the rest that follows it: the fingers have finished
+    # moving there, which is what an executor that actuates the gripper and then observes sees (at the change
+    # itself the fingers are still where they were, and the observation looks like the keyframe before)
+    for j, k in enumerate(merged):
+        if grip[k] == grip[k - 1]:
+            continue
+        end = merged[j + 1] - 1 if j + 1 < len(merged) else n - 1
+        while k < end and grip[k + 1] == grip[k] and np.all(np.abs(joint_vel[k + 1]) < STOP_VELOCITY):
+            k += 1
+        merged[j] = k
     return merged
 
 

@@ -23,6 +23,19 @@ def test_gripper_change_stop_and_last_frame_are_keyframes():
     assert 15 not in merged and 10 in merged and 25 in merged
 
 
+def test_gripper_change_moves_to_the_end_of_its_rest():
+    """With poses given, the keyframe of a gripper change is the last still frame after it (fingers done)."""
+    vel = _moving(40)
+    vel[10:22] = 0.0  # the arm rests 10..21: arrives, then closes the gripper at 14
+    grip = np.ones(40)
+    grip[14:] = 0
+    pos = np.zeros((40, 3))
+    pos[22:] = 0.3
+    kf = find_keyframes(vel, grip, eef_pos=pos)
+    assert 10 in kf and 21 in kf and 14 not in kf and kf[-1] == 39
+    assert 14 in find_keyframes(vel, grip)  # PerAct's raw rule keeps the change itself
+
+
 def test_adjacent_last_two_keep_the_later():
     vel = _moving(10)
     grip = np.ones(10)
