@@ -116,7 +116,7 @@ def kept_frames(demo, frames: str, every: int) -> list[int]:
 
 
 def write_metadata(root: Path, use_videos: bool, frames: str = "all", every: int | None = None) -> None:
-    meta = {"frames": frames, "every": every if frames == "keyframes" else None,"schema": SCHEMA_NAME, "version": SCHEMA_VERSION, "workspace_bounds": list(schema.WORKSPACE_BOUNDS),
+    meta = {"frames": frames, "every": every if frames == "keyframes" else None, "schema": SCHEMA_NAME, "version": SCHEMA_VERSION, "workspace_bounds": list(schema.WORKSPACE_BOUNDS),
             "cameras": list(schema.CAMERAS), "conditions": list(schema.CONDITIONS), "drawers": list(schema.DRAWERS),
             "rgb_video": use_videos, "depth_unit": "m", "extrinsics": "camera-to-world, OpenCV axes, row-major 4x4",
             "intrinsics": "row-major 3x3, pixel (u, v) = (column, row)"}
@@ -173,7 +173,8 @@ def sigint_deferred():
             raise KeyboardInterrupt
 
 
-def write_episode(args: argparse.Namespace, demo, first: bool) -> None:
+def write_episode(args: argparse.Namespace, demo, first: bool) -> int:
+    """Write one demo as an episode; returns the number of rows stored."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     rows = demo_frames(demo, kept_frames(demo, args.frames, args.every))
@@ -189,6 +190,7 @@ def write_episode(args: argparse.Namespace, demo, first: bool) -> None:
             ds.add_frame(row)
         ds.save_episode()
         ds.finalize()
+    return len(rows)
 
 
 def record(args: argparse.Namespace) -> dict:
@@ -214,10 +216,9 @@ def record(args: argparse.Namespace) -> dict:
                 failed += 1
                 bar.set_postfix(failed=failed)
                 continue
-            write_episode(args, demo, first)
+            frames += write_episode(args, demo, first)
             first = False
             recorded += 1
-            frames += len(kept_frames(demo, args.frames, args.every))
             bar.update(1)
     except KeyboardInterrupt:
         print(f"\ninterrupted: {recorded} finished episodes are saved; continue with --resume", file=sys.stderr)

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from lerobot_peract3d.gripper_symmetry import nearest_mirror
 from lerobot_peract3d.sim.motion import GRIPPER_CLOSE, GRIPPER_OPEN, StepHook, move_to, set_gripper
 
 PITCH_DEG = 30.0  # approach's angle below horizontal: at 45 deg the palm hits the handle above (0.15 m)
@@ -41,11 +42,9 @@ def grasp_rotation(out_axis: np.ndarray, current: Rotation, pitch_deg: float | N
     up = np.array([0.0, 0.0, 1.0])
     pitch = np.deg2rad(PITCH_DEG if pitch_deg is None else pitch_deg)
     approach = -np.cos(pitch) * n - np.sin(pitch) * up
-    candidates = []
-    for bar in (np.cross(up, n), -np.cross(up, n)):
-        closing = np.cross(bar, approach)
-        candidates.append(Rotation.from_matrix(np.stack([closing, bar, approach], axis=1)))
-    return min(candidates, key=lambda r: (r * current.inv()).magnitude())
+    bar = np.cross(up, n)
+    grasp = Rotation.from_matrix(np.stack([np.cross(bar, approach), bar, approach], axis=1))
+    return nearest_mirror(grasp, current)  # the other mirror has bar and closing axis negated
 
 
 def plan(world) -> list[Waypoint]:
