@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import subprocess
 import sys
@@ -27,6 +26,8 @@ import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+
+from scipy.stats import binomtest
 
 from lerobot_peract3d.schema import CONDITIONS
 
@@ -42,15 +43,12 @@ SELECTION_CHECKPOINTS = 2  # checkpoints per row scored on the training episodes
 BIN = Path(sys.executable).parent
 
 
-def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """Wilson score interval for a binomial proportion, in percent."""
+def wilson(successes: int, n: int) -> tuple[float, float]:
+    """Wilson score 95% interval for a binomial proportion, in percent (scipy's)."""
     if n == 0:
         return 0.0, 100.0
-    p = successes / n
-    denom = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return 100 * max(0.0, centre - half), 100 * min(1.0, centre + half)
+    ci = binomtest(successes, n).proportion_ci(confidence_level=0.95, method="wilson")
+    return 100 * float(ci.low), 100 * float(ci.high)
 
 
 def run(cmd: list[str], log: Path, threads: int | None = None) -> None:
@@ -111,6 +109,9 @@ def main(argv=None) -> int:
                            "pass another --data")
 
     train_seeds = recorded_seeds(args.data)
+    from benchmarks.generalization import VALIDATION_DATA, VALIDATION_DEMOS, VALIDATION_SEED, ensure_recorded
+
+    ensure_recorded(VALIDATION_DATA, "local/validation", VALIDATION_SEED, VALIDATION_DEMOS)
 
     results = {}
 
@@ -128,6 +129,17 @@ def main(argv=None) -> int:
         best_success, best_step, best = max(scored)
         print(f"{row}: checkpoint step {best_step} chosen, {best_success}/{select_episodes} on training episodes "
               f"(of {[(s, n) for n, s, _ in scored]})", flush=True)
+        # reported, not used: the checkpoint the validation demos (offline keyframe errors) would pick
+        validation = {}
+        for _, n, ckpt in scored:
+            js = out / stem / f"validation_{ckpt.name}.json"
+            if not js.is_file():
+                run([sys.executable, "-m", "benchmarks.generalization", "--checkpoint", str(ckpt / "pretrained_model"),
+                     "--json", str(js)], js.with_suffix(".log"), threads)
+            validation[n] = json.loads(js.read_text())["all"]
+        val_pick = min(validation, key=lambda n: (validation[n]["position_cm_median"], -n))
+        print(f"{row}: the validation demos would pick step {val_pick} "
+              f"({', '.join(f'{n}: {v['position_cm_median']:.1f} cm' for n, v in validation.items())})", flush=True)
         cells = {}
         with ThreadPoolExecutor(workers) as pool:  # each lerobot-eval is its own process
             runs = {c: pool.submit(evaluate, best / "pretrained_model", c, eval_episodes, out / stem / f"eval_{c}",
@@ -139,7 +151,8 @@ def main(argv=None) -> int:
                                 "wilson95": [round(lo, 1), round(hi, 1)],
                                 "paper": paper[CONDITIONS.index(condition)]}
         results[row] = {"config": config_path, "steps": steps, "chosen_step": best_step,
-                        "selection": {str(n): s for s, n, _ in scored}, "cells": cells}
+                        "selection": {str(n): s for s, n, _ in scored}, "validation_pick": val_pick,
+                        "validation": {str(n): v for n, v in validation.items()}, "cells": cells}
 
     # with --jobs 2, row i is evaluated (one thread) while row i+1 trains (one thread): on 2 cores that beats
     # running each step on both, since a second torch thread buys only ~1.3x

@@ -57,6 +57,13 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def check_args(args: argparse.Namespace) -> None:
+    from huggingface_hub.utils import HFValidationError, validate_repo_id
+
+    try:
+        validate_repo_id(args.repo_id)
+    except HFValidationError as e:
+        raise RecordError(f"--repo-id {args.repo_id!r} is not a Hub-style repo id (namespace/name of letters, digits, "
+                          f"'-', '_', '.'): {e}") from None
     if args.condition not in schema.CONDITIONS:
         raise RecordError(f"--condition {args.condition!r} is unknown; expected one of {schema.CONDITIONS}")
     if args.drawer != "random" and args.drawer not in schema.DRAWERS:
@@ -87,6 +94,44 @@ def check_args(args: argparse.Namespace) -> None:
                               + (f" --every {kept[1]}" if kept[1] else ""))
     elif root.exists():
         raise RecordError(f"--root {root} already exists; pass --resume to append to it (nothing was overwritten)")
+    check_writable(root if args.resume else _existing_parent(root))
+
+
+def _existing_parent(path: Path) -> Path:
+    path = path.absolute()
+    while not path.exists():
+        path = path.parent
+    return path
+
+
+def check_writable(folder: Path) -> None:
+    """Fail before simulating, not after: a read-only --root would otherwise cost a whole episode first."""
+    import tempfile
+
+    try:
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as e:
+        raise RecordError(f"cannot write in {folder} ({e.strerror}): choose another --root") from None
+
+
+@contextmanager
+def root_lock(root: Path):
+    """An exclusive lock on the dataset root for the whole run (a lock file beside it, since a new root does not
+    exist yet): a second recorder on the same root stops at once instead of corrupting the first one's files."""
+    import fcntl
+
+    lock_path = root.absolute().parent / f".{root.name}.lock"
+    lock_path.parent.mkdir(parents=True, exist_ok=True)
+    with open(lock_path, "a+") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise RecordError(f"another recorder is writing {root} (it holds {lock_path}); wait for it to finish")
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def dataset_features(use_videos: bool) -> dict:
@@ -174,30 +219,34 @@ def sigint_deferred():
 
 
 def write_episode(args: argparse.Namespace, demo, first: bool) -> int:
-    """Write one demo as an episode; returns the number of rows stored."""
+    """Write one demo as an episode; returns the number of rows stored. Call it with SIGINT deferred."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     rows = demo_frames(demo, kept_frames(demo, args.frames, args.every))
-    with sigint_deferred():
-        if first:
-            ds = LeRobotDataset.create(args.repo_id, fps=schema.FPS, features=dataset_features(args.video),
-                                       root=args.root, robot_type="panda", use_videos=args.video,
-                                       image_writer_threads=4)
-            write_metadata(args.root, args.video, args.frames, args.every)
-        else:
-            ds = LeRobotDataset.resume(args.repo_id, root=args.root, image_writer_threads=4)
-        for row in rows:
-            ds.add_frame(row)
-        ds.save_episode()
-        ds.finalize()
+    if first:
+        ds = LeRobotDataset.create(args.repo_id, fps=schema.FPS, features=dataset_features(args.video),
+                                   root=args.root, robot_type="panda", use_videos=args.video,
+                                   image_writer_threads=4)
+        write_metadata(args.root, args.video, args.frames, args.every)
+    else:
+        ds = LeRobotDataset.resume(args.repo_id, root=args.root, image_writer_threads=4)
+    for row in rows:
+        ds.add_frame(row)
+    ds.save_episode()
+    ds.finalize()
     return len(rows)
 
 
 def record(args: argparse.Namespace) -> dict:
+    check_args(args)
+    with root_lock(args.root):
+        return _record(args)
+
+
+def _record(args: argparse.Namespace) -> dict:
     from lerobot_peract3d.sim.demo import record_demo
     from lerobot_peract3d.sim.world import CabinetWorld, draw_episode
 
-    check_args(args)
     start = time.perf_counter()
     done_seeds = recorded_seeds(args.root) if args.resume else []
     seed = max([args.seed - 1, *done_seeds]) + 1
@@ -216,9 +265,10 @@ def record(args: argparse.Namespace) -> dict:
                 failed += 1
                 bar.set_postfix(failed=failed)
                 continue
-            frames += write_episode(args, demo, first)
-            first = False
-            recorded += 1
+            with sigint_deferred():  # an episode is written whole, and counted, before a SIGINT lands
+                frames += write_episode(args, demo, first)
+                first = False
+                recorded += 1
             bar.update(1)
     except KeyboardInterrupt:
         print(f"\ninterrupted: {recorded} finished episodes are saved; continue with --resume", file=sys.stderr)

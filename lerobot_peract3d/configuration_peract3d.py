@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig
+from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 
 from lerobot_peract3d import schema
 
@@ -58,6 +59,14 @@ class PerAct3DConfig(PreTrainedConfig):
     rotation_resolution_deg: float = 5.0
     text_vocab_size: int = 4096
     text_max_len: int = 16
+    # translation decoder: "local" (a FiLM-conditioned 3D conv U-Net over the patch grid, weights shared over
+    # positions) or "query" (linear in the decoded patch query, with a learned per-patch position: memorizes)
+    decoder: str = "local"
+    local_channels: int = 16  # conv channels at the patch grid (20^3, 5 cm cells)
+    local_coarse_channels: int = 32  # conv channels at half that resolution (10^3, 10 cm cells)
+    local_hidden_dim: int = 64  # the local feature at a patch (offsets, rotation/gripper/collision)
+    local_skip_radius: int = 1  # the offsets see the voxel content of the patches within +-this many patches
+    inference_patches: int = 8  # select_action computes in-patch offsets at this many most likely patches
 
     # objectives
     reconstruction: str = "masked"  # "none" (PerAct) | "full" | "masked"
@@ -87,6 +96,11 @@ class PerAct3DConfig(PreTrainedConfig):
     optimizer_lr: float = 5e-4
     optimizer_weight_decay: float = 1e-6
     optimizer_betas: tuple[float, float] = (0.9, 0.999)
+    # lr schedule: linear warm-up to optimizer_lr, then cosine decay to scheduler_decay_lr over
+    # scheduler_decay_steps (LeRobot scales both down when training is shorter); warm-up 0 = constant lr
+    scheduler_warmup_steps: int = 200
+    scheduler_decay_steps: int = 6000
+    scheduler_decay_lr: float = 5e-5
 
     def __post_init__(self):
         super().__post_init__()
@@ -97,6 +111,10 @@ class PerAct3DConfig(PreTrainedConfig):
         if len(self.scene_bounds) != 6:
             raise ValueError(f"scene_bounds must be 6 numbers (x_min, y_min, z_min, x_max, y_max, z_max); "
                              f"got {self.scene_bounds}")
+        if self.decoder not in ("local", "query"):
+            raise ValueError(f"decoder must be 'local' or 'query'; got {self.decoder!r}")
+        if self.inference_patches < 1:
+            raise ValueError(f"inference_patches must be at least 1; got {self.inference_patches}")
         if self.n_obs_steps != 1:
             raise ValueError(f"peract3d uses the current frame only: n_obs_steps must be 1, got {self.n_obs_steps}")
         for name in ("occupancy_class_weight", "patch_occupancy_class_weight"):
@@ -110,8 +128,12 @@ class PerAct3DConfig(PreTrainedConfig):
         return AdamWConfig(lr=self.optimizer_lr, weight_decay=self.optimizer_weight_decay,
                            betas=tuple(self.optimizer_betas))
 
-    def get_scheduler_preset(self) -> None:
-        return None
+    def get_scheduler_preset(self) -> CosineDecayWithWarmupSchedulerConfig | None:
+        if self.scheduler_warmup_steps <= 0:
+            return None
+        return CosineDecayWithWarmupSchedulerConfig(
+            num_warmup_steps=self.scheduler_warmup_steps, num_decay_steps=self.scheduler_decay_steps,
+            peak_lr=self.optimizer_lr, decay_lr=self.scheduler_decay_lr)
 
     def required_input_keys(self) -> list[str]:
         """Every observation key the policy reads, in a stable order."""

@@ -44,6 +44,32 @@ def depth_to_world_points(depth: Tensor, intrinsics: Tensor, cam_to_world: Tenso
     return torch.addcmul(t[:, None, :3, 3], rays, depth.reshape(b, h * w, 1))  # (B, HW, 3) world frame
 
 
+def check_calibration(intrinsics: Tensor, cam_to_world: Tensor, height: int, width: int, intrinsics_key: str,
+                      extrinsics_key: str) -> None:
+    """Refuse calibration that would back-project to garbage, naming the key: non-finite values, a singular or
+    non-pinhole K, a principal point outside the image's central half (K made for another image size), or a
+    camera-to-world matrix that is not a rigid transform. intrinsics (B, 3, 3), cam_to_world (B, 4, 4)."""
+    for key, m in ((intrinsics_key, intrinsics), (extrinsics_key, cam_to_world)):
+        if not torch.isfinite(m).all():
+            raise ValueError(f"{key} holds non-finite values (NaN or inf)")
+    fx, fy, cx, cy = intrinsics[:, 0, 0], intrinsics[:, 1, 1], intrinsics[:, 0, 2], intrinsics[:, 1, 2]
+    bottom = intrinsics[:, 2] - torch.tensor([0.0, 0.0, 1.0], device=intrinsics.device, dtype=intrinsics.dtype)
+    if (fx <= 0).any() or (fy <= 0).any() or bottom.abs().amax() > 1e-6:
+        raise ValueError(f"{intrinsics_key} is not a pinhole K [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0 "
+                         f"(singular or corrupt); got {intrinsics[0].tolist()}")
+    if ((cx < width / 4) | (cx > 3 * width / 4) | (cy < height / 4) | (cy > 3 * height / 4)).any():
+        raise ValueError(f"{intrinsics_key} has its principal point at (cx, cy) = ({float(cx[0]):g}, {float(cy[0]):g}), "
+                         f"outside the central half of the {width}x{height} image: the intrinsics belong to another "
+                         f"image size (rescale K with the image)")
+    rot = cam_to_world[:, :3, :3]
+    eye = torch.eye(3, device=rot.device, dtype=rot.dtype)
+    last = cam_to_world[:, 3] - torch.tensor([0.0, 0.0, 0.0, 1.0], device=rot.device, dtype=rot.dtype)
+    if ((rot.transpose(1, 2) @ rot - eye).abs().amax() > 1e-3 or (torch.linalg.det(rot) < 0).any()
+            or last.abs().amax() > 1e-6):
+        raise ValueError(f"{extrinsics_key} is not a rigid camera-to-world transform (orthonormal rotation, last row "
+                         f"[0, 0, 0, 1]); got {cam_to_world[0].tolist()}")
+
+
 def valid_depth_mask(depth: Tensor, max_depth: float = schema.MAX_DEPTH_M) -> Tensor:
     """True where a depth value is a real return: finite, > 0 and < max_depth (any shape in, same shape out)."""
     return torch.isfinite(depth) & (depth > 0) & (depth < max_depth)

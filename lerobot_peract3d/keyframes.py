@@ -24,6 +24,8 @@ def find_keyframes(joint_vel: np.ndarray, gripper_open: np.ndarray, eef_pos: np.
     Rule (PerAct): frame i > 0 is a keyframe if the gripper state changed at i, or i is the last frame, or the
     arm stopped (all joint velocities near zero, gripper unchanged over i-2..i+1, not the second-to-last
     frame, at least STOP_COOLDOWN frames since the last stop). If the last two are adjacent, the earlier goes.
+    A demo that starts at rest (real robots usually do) gets no stop keyframe before its first frame with motion:
+    "stay where you are" is no action to learn.
     """
     joint_vel = np.asarray(joint_vel, dtype=float)
     grip = np.asarray(gripper_open).reshape(-1).astype(int)
@@ -34,11 +36,14 @@ def find_keyframes(joint_vel: np.ndarray, gripper_open: np.ndarray, eef_pos: np.
         raise ValueError(f"a demo needs at least 2 frames, got {n}")
     keyframes: list[int] = []
     cooldown = 0
+    moving = np.any(np.abs(joint_vel) >= STOP_VELOCITY, axis=1)  # (T,)
+    first_motion = int(np.argmax(moving)) if moving.any() else n
     for i in range(1, n):
         changed = grip[i] != grip[i - 1]
         window = grip[max(0, i - 2): min(n, i + 2)]
         small = bool(np.all(np.abs(joint_vel[i]) < STOP_VELOCITY))
-        stopped = small and i < n - 2 and bool(np.all(window == grip[i])) and cooldown <= 0
+        stopped = (small and first_motion < i < n - 2 and bool(np.all(window == grip[i]))
+                   and cooldown <= 0)
         cooldown = STOP_COOLDOWN if stopped else cooldown - 1
         if changed or stopped or i == n - 1:
             keyframes.append(i)

@@ -17,6 +17,7 @@ Unbatched single frames ((3, H, W), (9,), (11,), ...) get a batch dimension of 1
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,7 +30,7 @@ from lerobot_peract3d import schema
 from lerobot_peract3d.action_codec import ActionCodec
 from lerobot_peract3d.augmentation import AugmentationParams, se3_augment
 from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
-from lerobot_peract3d.geometry import depth_to_world_points, valid_depth_mask
+from lerobot_peract3d.geometry import check_calibration, depth_to_world_points, valid_depth_mask
 from lerobot_peract3d.losses import action_losses, occupancy_loss, rgb_loss, translation_loss
 from lerobot_peract3d.masking import random_patch_mask
 from lerobot_peract3d.network import NetworkConfig, PerAct3DNetwork
@@ -79,6 +80,35 @@ class PerAct3DPolicy(PreTrainedPolicy):
                                              config.aug_yaw_step_deg, config.aug_max_tries)
 
     # ---------------------------------------------------------------- LeRobot API
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, **kwargs):
+        """LeRobot's loader, with a plain "not found" for a missing local checkpoint folder (LeRobot would try
+        it as a Hub repo id and fail on its syntax)."""
+        from huggingface_hub.utils import HFValidationError, validate_repo_id
+
+        path = str(pretrained_name_or_path)
+        if not os.path.isdir(path):
+            try:
+                validate_repo_id(path)
+            except HFValidationError:
+                raise FileNotFoundError(f"checkpoint folder {path} not found (nor is it a Hub repo id)") from None
+        return super().from_pretrained(pretrained_name_or_path, **kwargs)
+
+    @classmethod
+    def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
+        """Always strict: weights that do not match config.json would leave layers silently random."""
+        from lerobot.utils.device_utils import resolve_safetensors_device
+        from safetensors.torch import load_model
+
+        missing, unexpected = load_model(model, model_file, strict=False,
+                                         device=resolve_safetensors_device(map_location))
+        missing, unexpected = sorted(missing), sorted(unexpected)
+        if missing or unexpected:
+            raise ValueError(f"{model_file} does not match its config.json: {len(missing)} weights missing "
+                             f"{missing[:5]}, {len(unexpected)} unexpected {unexpected[:5]}; the config's sizes "
+                             f"(e.g. self_attn_layers, decoder) must be those the checkpoint was trained with")
+        return model
+
     def get_optim_params(self) -> dict:
         return self.parameters()
 
@@ -94,7 +124,8 @@ class PerAct3DPolicy(PreTrainedPolicy):
         """(B, 9) next keyframe action: argmax of every head; translation = centre of the best voxel."""
         points, colors, valid, proprio, tasks = self._observation(batch)
         vox = self.voxelizer(points, colors, valid)
-        out = self._run_network(vox, None, proprio, tasks, offset_patch=None, recon=False)
+        out = self._run_network(vox, None, proprio, tasks, offset_patch=None, recon=False,
+                                top_patches=self.config.inference_patches)
         return self._decode(out)
 
     @torch.no_grad()
@@ -184,18 +215,18 @@ class PerAct3DPolicy(PreTrainedPolicy):
 
     # ---------------------------------------------------------------- internals
     def _run_network(self, vox: VoxelBatch, hidden: Tensor | None, proprio: Tensor, tasks: list[str], *,
-                     offset_patch: Tensor | None, recon: bool):
+                     offset_patch: Tensor | None, recon: bool, top_patches: int | None = None):
         visible = torch.ones_like(vox.patch_id, dtype=torch.bool)  # (V,)
         if hidden is not None:
             visible = ~hidden[vox.patch_sample, vox.patch_id]
         recon_rows = torch.arange(vox.patch_id.numel(), device=proprio.device) if recon else None
         return self.model(vox.patch_features, vox.patch_sample, vox.patch_id, visible, hidden, proprio, tasks,
-                          offset_patch=offset_patch, occupancy=recon, recon_rows=recon_rows)
+                          offset_patch=offset_patch, top_patches=top_patches, occupancy=recon,
+                          recon_rows=recon_rows)
 
     def _decode(self, out) -> Tensor:
-        """Exact argmax of log p(voxel) over all G^3 voxels, and of every other head."""
-        ijk = patch_major_to_ijk(out.translation_log_probs().argmax(-1), self.config.voxel_size,
-                                 self.config.patch_size)
+        """Argmax of log p(voxel) over the voxels of the candidate patches, and of every other head."""
+        ijk = patch_major_to_ijk(out.best_voxel(), self.config.voxel_size, self.config.patch_size)
         return self.codec.decode(ijk, out.rotation.argmax(-1), out.gripper.argmax(-1), out.collision.argmax(-1))
 
     def _observation(self, batch: dict) -> tuple[Tensor, Tensor, Tensor, Tensor, list[str]]:
@@ -216,8 +247,14 @@ class PerAct3DPolicy(PreTrainedPolicy):
                 raise ValueError(f"{schema.rgb_key(cam)} has shape {tuple(rgb.shape)} but {schema.depth_key(cam)} "
                                  f"has {tuple(depth.shape)}: image and depth must be the same size")
             b = rgb.shape[0]
+            if b == 0:
+                raise ValueError(f"{schema.rgb_key(cam)} holds an empty batch (batch size 0)")
+            if not torch.isfinite(rgb).all():
+                raise ValueError(f"{schema.rgb_key(cam)} holds non-finite values (NaN or inf)")
             ks.append(_calibration(batch[schema.intrinsics_key(cam)], 3, b, schema.intrinsics_key(cam)).to(dev))
             ts.append(_calibration(batch[schema.extrinsics_key(cam)], 4, b, schema.extrinsics_key(cam)).to(dev))
+            check_calibration(ks[-1], ts[-1], rgb.shape[-2], rgb.shape[-1], schema.intrinsics_key(cam),
+                              schema.extrinsics_key(cam))
             rgbs.append(rgb.float())
             depths.append(depth)
         _check_metres(depths, [schema.depth_key(cam) for cam in cfg.cameras])
@@ -230,6 +267,19 @@ class PerAct3DPolicy(PreTrainedPolicy):
         points = depth_to_world_points(depth, torch.stack(ks, 1).flatten(0, 1), torch.stack(ts, 1).flatten(0, 1))
         points = points.reshape(b, c * h * w, 3)  # (B, C*H*W, 3)
         valid = valid_depth_mask(depth, cfg.max_depth_m).reshape(b, c * h * w)
+        lo = torch.tensor(cfg.scene_bounds[:3], device=dev)
+        hi = torch.tensor(cfg.scene_bounds[3:], device=dev)
+        usable = valid & ((points >= lo) & (points < hi)).all(-1)  # (B, C*H*W)
+        empty = (~usable.any(-1)).nonzero().flatten()
+        if empty.numel():
+            i = int(empty[0])
+            per_cam = usable[i].reshape(c, h * w).sum(-1).tolist()
+            per_cam_valid = valid[i].reshape(c, h * w).sum(-1).tolist()
+            raise ValueError(
+                f"sample {i} has no valid depth point inside the workspace {tuple(cfg.scene_bounds)}: per camera, "
+                + ", ".join(f"{schema.depth_key(cam)}: {nv} valid pixels, {nu} in the workspace"
+                            for cam, nv, nu in zip(cfg.cameras, per_cam_valid, per_cam))
+                + " (depth all zero, negative or NaN, or extrinsics that put the cameras elsewhere)")
         colors = torch.stack(rgbs, 1).permute(0, 1, 3, 4, 2).reshape(b, c * h * w, 3) * 2.0 - 1.0  # [-1, 1]
 
         state = batch[schema.STATE_KEY].to(dev, torch.float32)
@@ -237,6 +287,8 @@ class PerAct3DPolicy(PreTrainedPolicy):
             state = state[None]
         if state.shape != (b, schema.STATE_DIM):
             raise ValueError(f"{schema.STATE_KEY} must be (B={b}, {schema.STATE_DIM}); got {tuple(state.shape)}")
+        if not torch.isfinite(state).all():
+            raise ValueError(f"{schema.STATE_KEY} holds non-finite values (NaN or inf)")
         sl = schema.STATE_SLICES
         proprio = torch.cat([state[:, sl["gripper_open"]], state[:, sl["fingers"]] * FINGER_SCALE,
                              state[:, sl["time"]]], -1)  # (B, 4) PerAct's proprio
@@ -245,6 +297,8 @@ class PerAct3DPolicy(PreTrainedPolicy):
             raise KeyError("batch has no 'task' (the language instruction, list[str]); LeRobot datasets and envs "
                            "provide it: check the dataset's tasks or the env's task_description")
         tasks = batch["task"]
+        if tasks is None or (not isinstance(tasks, str) and any(not isinstance(t, str) for t in tasks)):
+            raise ValueError(f"'task' must be an instruction string or a list of them; got {tasks!r}")
         tasks = [tasks] if isinstance(tasks, str) else list(tasks)
         if len(tasks) == 1 and b > 1:
             tasks = tasks * b

@@ -1,33 +1,35 @@
-"""PerceiverIO for PerAct with masked 3D reconstruction, shaped for CPU speed.
+"""PerceiverIO for PerAct with masked 3D reconstruction, shaped for CPU speed, in four stages:
 
-Same objectives and 100^3 output resolution as PerAct, different compute:
-- patchify = one linear map of each 5^3 x 10 patch (what PerAct's 5^3 stride-5 conv computes), applied only
-  to the patches that hold points and are not masked; the encoder sees those tokens (padded to the batch max
-  with a key-padding mask) plus one proprio token and the language tokens; as in PerAct, the proprio embedding
-  is also added to every patch token and every decoder query;
-- the 64 x 64 latents cross-attend to them (1 head), then 6 self-attention layers (8 heads);
-- an MAE-style decoder: one query per patch (all P^3 = 8000) = positional embedding + proprio + content, where content
-  is the patch's own input token if it was visible, a learned `mask_token` if it was masked, and a learned
-  `empty_token` if it was visible but empty. The queries cross-attend to the latents (1 head).
-  Outputs are hierarchical, which is what makes a 10^6-voxel output affordable on a CPU:
-  * coarse, for every patch: one translation logit and one occupancy logit, linear in the decoded query,
-    plus a per-sample linear scorer of the query built from the pooled latents and instruction (so the
-    instruction can pick patches directly). Being linear, these are computed from a position table and a
-    content table without ever building the (B, 8000, d) query tensor;
-  * fine, only for the patches that need it: an MLP on the decoded query, then per-voxel heads with 125
-    translation-offset logits, 125 occupancy logits and 125 x 3 RGB values (MAE-style light linear heads).
-  Translation log p(voxel) = log_softmax over patches + log_softmax over the patch's 125 offsets: a proper
-  distribution over all 10^6 voxels whose cross-entropy needs the fine head only at the target patch.
-  Occupancy p(voxel) = p(patch occupied) * p(voxel occupied | patch occupied): the fine head runs on the
-  occupied patches only (visible or masked). At inference the fine head runs on every patch (exact argmax).
-  This replaces PerAct's 100^3 convolutional upsampler, where ~95% of its FLOPs go.
-- rotation (3 x 72), gripper (2) and collision (2) logits come from an MLP over the mean- and max-pooled
-  latents, the proprio embedding, the pooled language and, like PerAct's features at its translation
-  heatmap, the decoded feature of the patch holding the next gripper position (the target's in training,
-  the argmax voxel's at inference): the handle's local geometry is what sets the grasp's yaw.
-- attention dropout applies in the encoder and latent layers; the decoder's (B, 8000, 64) attention map is
-  left undropped (sampling that mask alone cost ~15% of a CPU training step).
-Sizes: B batch, V occupied patches in the batch, N visible tokens per sample (padded), L language tokens.
+encode -> decode -> local -> heads.
+
+- encode: patchify = one linear map of each 5^3 x 10 patch (what PerAct's 5^3 stride-5 conv computes), applied
+  only to the patches that hold points and are not masked; proprio is added to every token (PerAct tiles it over
+  its voxels); 64 x 64 latents cross-attend to the tokens, the proprio token and the language tokens (1 head),
+  then 6 self-attention layers (8 heads).
+- decode: an MAE-style single-head cross-attention of one query per patch (all P^3 = 8000) over the latents,
+  query = positional embedding + proprio + content (the patch's own token if visible, `mask_token` if masked,
+  `empty_token` if visible but empty). Every map of the query that is needed at all patches is linear, so the
+  (B, P^3, d) query tensor is never built. It gives the coarse occupancy logit of every patch and, at the
+  patches that need it, a refined feature for the per-voxel reconstruction heads (occupancy, RGB).
+- local (`decoder="local"`, the default): the translation decoder, a small FiLM-conditioned 3D conv U-Net over
+  the 20^3 patch grid, fed with each patch's voxel content (occupancy + RGB of its 125 voxels, no absolute
+  coordinates) and a low-dimensional readout of the decoded latents. Its weights are shared over the grid and
+  its receptive field is +-6 patches (+-30 cm), so "a handle here means a pre-grasp two patches out" is one
+  kernel, reused at every pose: the role of PerAct's convolutional upsampler, at ~1/100 of its cost. It has no
+  per-patch learned bias. A patch's in-patch offsets and its local feature come from an MLP over the U-Net's
+  feature there plus a skip of the voxel content of its neighbour patches (+-local_skip_radius) (sub-patch precision from the
+  handle's own voxels). `decoder="query"` keeps the earlier translation head (linear in the decoded query,
+  with the learned position embedding), for side-by-side measurement.
+- heads: translation log p(voxel) = log_softmax over patches + log_softmax over the patch's 125 offsets, a
+  proper distribution over all 10^6 voxels whose cross-entropy needs offsets at the target patch only. At
+  inference offsets are computed at the `top_patches` most likely patches (all of them when None, e.g. for
+  pictures). Rotation (3 x 72), gripper and collision logits come from an MLP over the pooled latents, proprio
+  and language, the local feature at the next position's patch (the target's in training, the chosen one at
+  inference) and, for the local decoder, a global max-pool of its conv features (as PerAct's heads read).
+Attention dropout applies in the encoder and latent layers; the decoder's (B, 8000, 64) attention map is left
+undropped (sampling that mask alone cost ~15% of a CPU training step).
+Sizes: B batch, V occupied patches in the batch, N visible tokens per sample (padded), L language tokens,
+K patches per sample with offsets, n = patches per axis (P^3 = n^3), c local channels.
 """
 
 from __future__ import annotations
@@ -65,6 +67,11 @@ class NetworkConfig:
     text_vocab_size: int
     text_max_len: int
     head_hidden_dim: int
+    decoder: str
+    local_channels: int
+    local_coarse_channels: int
+    local_hidden_dim: int
+    local_skip_radius: int
 
     @classmethod
     def from_policy_config(cls, config, rotation_bins: int, proprio_dim: int = 4) -> "NetworkConfig":
@@ -78,20 +85,35 @@ class NetworkConfig:
 @dataclass
 class NetworkOutput:
     translation_patch: Tensor  # (B, P^3) patch logits
-    translation_offset: Tensor  # (B, p^3) at `offset_patch`, or (B, P^3, p^3) for every patch
+    translation_offset: Tensor  # (B, p^3) at a given `offset_patch`, else (B, K, p^3) at `offset_patches`
     rotation: Tensor  # (B, 3, bins)
     gripper: Tensor  # (B, 2)
     collision: Tensor  # (B, 2)
     occupancy_patch: Tensor | None  # (B, P^3) logits, when asked for
     occupancy_voxel: Tensor | None  # (R, p^3) logits for the requested patch rows
     rgb: Tensor | None  # (R, p^3, 3) in (-1, 1) for the requested patch rows
+    offset_patches: Tensor | None = None  # (B, K) patches the offsets were computed at (None: one given patch)
+
+    def candidate_log_probs(self) -> Tensor:
+        """(B, K, p^3) log p(voxel) at the candidate patches' voxels."""
+        if self.offset_patches is None:
+            raise ValueError("translation offsets were computed at one given patch per sample only")
+        lp_patch = self.translation_patch.log_softmax(-1).gather(1, self.offset_patches)  # (B, K)
+        return lp_patch[..., None] + self.translation_offset.log_softmax(-1)
+
+    def best_voxel(self) -> Tensor:
+        """(B,) patch-major id of the most likely voxel among the candidate patches' voxels."""
+        lp = self.candidate_log_probs()
+        p3 = lp.shape[-1]
+        best = lp.flatten(1).argmax(-1)  # (B,) in [0, K p^3)
+        return self.offset_patches.gather(1, (best // p3)[:, None])[:, 0] * p3 + best % p3
 
     def translation_log_probs(self) -> Tensor:
-        """(B, G^3) log p(voxel) over patch-major voxel ids; needs offsets for every patch (inference)."""
-        if self.translation_offset.dim() != 3:
-            raise ValueError("translation offsets were computed for one patch per sample only")
-        lp = self.translation_patch.log_softmax(-1)[..., None] + self.translation_offset.log_softmax(-1)
-        return lp.flatten(1)
+        """(B, G^3) log p(voxel) over patch-major voxel ids; needs offsets at every patch (top_patches=None)."""
+        if self.offset_patches is None or self.offset_patches.shape[1] != self.translation_patch.shape[1]:
+            raise ValueError("translation offsets were not computed at every patch (pass top_patches=None)")
+        lp = self.candidate_log_probs()
+        return lp.gather(1, self.offset_patches.argsort(1)[..., None].expand_as(lp)).flatten(1)
 
 
 class Attention(nn.Module):
@@ -143,13 +165,114 @@ def _pack(sample: Tensor, batch_size: int) -> tuple[Tensor, Tensor, int]:
     return slot, counts, int(counts.max()) if sample.numel() else 0
 
 
+DECODERS = ("local", "query")
+
+
+@dataclass
+class Encoded:
+    """What the encoder hands the decoders."""
+
+    z: Tensor  # (B, L_lat, dl) latents
+    tok: Tensor  # (Nv, d) tokens of the visible occupied patches, rows sorted by sample
+    rows: Tensor  # (Nv,) their rows among the V occupied patches
+    prop: Tensor  # (B, 1, d) proprio embedding
+    cond: Tensor  # (B, 2 dl + 2 d) pooled latents (mean, max), proprio, pooled language
+
+
+@dataclass
+class Decoded:
+    """The patch queries' attention over the latents, in factorized form (see `decode`)."""
+
+    attn: Tensor  # (B, P^3, L_lat)
+    vo: Tensor  # (B, L_lat, d) values already mapped to the query space
+    table: Tensor  # (2 + Nv, d) query contents: empty token, mask token, visible tokens
+    kind: Tensor  # (B, P^3) row of `table` each patch's content is
+    coarse: Tensor  # (B, P^3, 2) query-linear logits: translation (decoder="query"), occupancy
+
+
+class LocalDecoder(nn.Module):
+    """Translation decoder with weights shared over the patch grid (see the module docstring).
+
+    Shift-equivariant by construction in its inputs: shifting the content and readout grids by k whole patches
+    shifts `patch_logits` and `features` by k patches, away from the borders (zero padding).
+    """
+
+    def __init__(self, cfg: NetworkConfig, cond_dim: int):
+        super().__init__()
+        p3, c, cc = cfg.patch**3, cfg.local_channels, cfg.local_coarse_channels
+        self.n = cfg.grid // cfg.patch
+        self.content_embed = nn.Linear(p3 * 4, c, bias=False)  # RGB + occupancy of a patch's voxels
+        self.readout = nn.Linear(cfg.token_dim, c)  # low-dimensional readout of the decoded latents
+        self.stem = nn.Conv3d(2 * c + 2, c, 1)  # + 2 flags: visible-occupied, hidden
+        self.down = nn.Conv3d(c, cc, 3, stride=2, padding=1)  # n^3 -> (n/2)^3: 10 cm cells
+        self.mid = nn.ModuleList(nn.Conv3d(cc, cc, 3, padding=1) for _ in range(2))
+        self.up = nn.Conv3d(cc, c, 1)
+        self.fine = nn.Conv3d(c, c, 3, padding=1)
+        self.film_sizes = [cc, cc, cc, c]  # down, mid x2, fine
+        self.film = nn.Linear(cond_dim, 2 * sum(self.film_sizes))
+        nn.init.zeros_(self.film.weight)
+        nn.init.zeros_(self.film.bias)  # start as plain convolutions
+        self.logit = nn.Conv3d(c, 1, 1)
+        r = cfg.local_skip_radius
+        self.offset_mlp = nn.Sequential(nn.Linear(((2 * r + 1) ** 3 + 1) * c, cfg.local_hidden_dim), nn.GELU())
+        # (P^3, (2r+1)^3) ids of each patch's neighbours within +-r patches; outside the grid -> P^3 (a zero row)
+        n = self.n
+        ijk = torch.stack(torch.meshgrid(*[torch.arange(n)] * 3, indexing="ij"), -1).reshape(-1, 1, 3)
+        step = torch.stack(torch.meshgrid(*[torch.arange(-r, r + 1)] * 3, indexing="ij"), -1).reshape(1, -1, 3)
+        nb = ijk + step  # (P^3, 27, 3)
+        inside = ((nb >= 0) & (nb < n)).all(-1)
+        ids = (nb[..., 0] * n + nb[..., 1]) * n + nb[..., 2]
+        self.register_buffer("neighbours", torch.where(inside, ids, n**3), persistent=False)
+
+    def grid(self, x: Tensor) -> Tensor:
+        """(B, P^3, C) patch-id order -> (B, C, n, n, n)."""
+        return x.transpose(1, 2).reshape(x.shape[0], x.shape[2], self.n, self.n, self.n)
+
+    def forward(self, emb: Tensor, readout: Tensor, flags: Tensor, cond: Tensor) -> tuple[Tensor, Tensor]:
+        """emb (B, P^3, c) content embedding (`content_embed` of the voxels' occupancy + RGB, 0 where empty or
+        hidden), readout (B, P^3, c) `readout` of the decoded latents, flags (B, P^3, 2), cond (B, cond_dim) ->
+        patch logits (B, P^3), features (B, P^3, c)."""
+        x = self.stem(self.grid(torch.cat([emb, readout, flags], -1)))  # (B, c, n, n, n)
+        films = iter(self._films(cond))
+
+        def act(y: Tensor) -> Tensor:
+            gamma, beta = next(films)
+            return F.gelu(y * (1 + gamma) + beta)
+
+        y = act(self.down(x))  # (B, cc, n/2, n/2, n/2)
+        for conv in self.mid:
+            y = act(conv(y)) + y
+        y = x + self.up(F.interpolate(y, size=x.shape[-3:], mode="nearest"))  # (B, c, n, n, n)
+        y = act(self.fine(y)) + y
+        logits = self.logit(y).flatten(1)  # (B, P^3)
+        return logits, y.flatten(2).transpose(1, 2)
+
+    def _films(self, cond: Tensor) -> list[tuple[Tensor, Tensor]]:
+        """Per-layer (gamma, beta), each (B, C, 1, 1, 1), from the instruction, proprio and pooled scene."""
+        parts = self.film(cond).split([2 * s for s in self.film_sizes], -1)
+        return [tuple(p[..., None, None, None].chunk(2, 1)) for p in parts]
+
+    def patch_features(self, features: Tensor, emb: Tensor, patches: Tensor) -> Tensor:
+        """features, emb (B, P^3, c), patches (B, K) -> local features (B, K, hidden): the U-Net feature at
+        the patch and the voxel content of its neighbours within +-local_skip_radius patches."""
+        b, k = patches.shape
+        rows = torch.arange(b, device=patches.device)[:, None]
+        padded = torch.cat([emb, emb.new_zeros(b, 1, emb.shape[-1])], 1)  # (B, P^3 + 1, c)
+        nb = padded[rows[..., None], self.neighbours[patches]]  # (B, K, (2r+1)^3, c)
+        return self.offset_mlp(torch.cat([features[rows, patches], nb.flatten(2)], -1))  # (B, K, hidden)
+
+
 class PerAct3DNetwork(nn.Module):
     def __init__(self, cfg: NetworkConfig):
         super().__init__()
+        if cfg.decoder not in DECODERS:
+            raise ValueError(f"decoder must be one of {DECODERS}; got {cfg.decoder!r}")
         self.cfg = cfg
         p3 = cfg.patch**3
         self.num_patches = (cfg.grid // cfg.patch) ** 3
         d, dl, dh = cfg.token_dim, cfg.latent_dim, cfg.decoder_dim_head
+        cond_dim = 2 * dl + 2 * d
+        # encode
         self.patch_embed = nn.Linear(p3 * NUM_FEATURES, d)  # == PerAct's 5^3 stride-5 conv on one patch
         self.patch_pos = nn.Parameter(torch.randn(self.num_patches, d) * 0.02)  # (P^3, d)
         self.proprio_embed = nn.Linear(cfg.proprio_dim, d)
@@ -159,7 +282,7 @@ class PerAct3DNetwork(nn.Module):
         self.encoder = Block(dl, d, cfg.cross_heads, cfg.cross_dim_head, cfg.attn_dropout)
         self.layers = nn.ModuleList(Block(dl, dl, cfg.self_heads, cfg.self_dim_head, cfg.attn_dropout)
                                     for _ in range(cfg.self_attn_layers))
-        # decoder: single-head cross-attention of patch queries over the latents, written out so the coarse
+        # decode: single-head cross-attention of patch queries over the latents, written out so the coarse
         # outputs never materialize the (B, P^3, d) attention output
         self.mask_token = nn.Parameter(torch.randn(d) * 0.02)
         self.empty_token = nn.Parameter(torch.randn(d) * 0.02)
@@ -167,33 +290,96 @@ class PerAct3DNetwork(nn.Module):
         self.dec_q = nn.Linear(d, dh, bias=False)
         self.dec_kv = nn.Linear(dl, 2 * dh, bias=False)
         self.dec_out = nn.Linear(dh, d)
-        self.coarse_head = nn.Linear(d, 2)  # translation patch logit, occupancy patch logit
+        self.coarse_head = nn.Linear(d, 2)  # translation patch logit (decoder="query"), occupancy patch logit
         # plus a per-sample linear scorer of the queries made from the pooled scene + instruction: lets the
         # instruction pick patches directly ("top" vs "bottom" drawer) at the cost of one (B, P^3, d) bmm
-        self.coarse_dynamic = nn.Linear(2 * dl + 2 * d, 2 * d)
+        self.coarse_dynamic = nn.Linear(cond_dim, 2 * d)
         self.fine_mlp = FeedForward(d, cfg.decoder_ff_mult)
         self.fine_norm = nn.LayerNorm(d)
-        self.offset_head = nn.Linear(d, p3)
         self.occupancy_head = nn.Linear(d, p3)
         self.rgb_head = nn.Linear(d, p3 * 3)
+        # local
+        if cfg.decoder == "local":
+            self.local_decoder = LocalDecoder(cfg, cond_dim)
+            local_dim, global_dim = cfg.local_hidden_dim, cfg.local_channels
+        else:
+            local_dim, global_dim = d, 0
+        # heads
+        self.offset_head = nn.Linear(local_dim, p3)
         self.action_mlp = nn.Sequential(
-            nn.Linear(2 * dl + 3 * d, cfg.head_hidden_dim), nn.GELU(),
+            nn.Linear(cond_dim + local_dim + global_dim, cfg.head_hidden_dim), nn.GELU(),
             nn.Linear(cfg.head_hidden_dim, cfg.head_hidden_dim), nn.GELU(),
             nn.Linear(cfg.head_hidden_dim, 3 * cfg.rotation_bins + 4),
         )
 
     def forward(self, patch_features: Tensor, patch_sample: Tensor, patch_id: Tensor, visible: Tensor,
                 hidden: Tensor | None, proprio: Tensor, texts: list[str], *, offset_patch: Tensor | None = None,
-                occupancy: bool = False, recon_rows: Tensor | None = None) -> NetworkOutput:
+                top_patches: int | None = None, occupancy: bool = False,
+                recon_rows: Tensor | None = None) -> NetworkOutput:
         """patch_features (V, p^3, 10), patch_sample/patch_id/visible (V,), hidden (B, P^3) bool or None,
         proprio (B, 4), texts: B strings.
         offset_patch (B,): the one patch per sample to compute translation offsets at (training: the target's);
-        None computes them at every patch. occupancy: also return patch occupancy logits. recon_rows (R,):
-        rows of the V occupied patches to return per-voxel occupancy and RGB for (sorted by sample)."""
+        None computes them at the `top_patches` most likely patches (None: at every patch). occupancy: also
+        return patch occupancy logits. recon_rows (R,): rows of the V occupied patches to return per-voxel
+        occupancy and RGB for (sorted by sample)."""
+        enc = self.encode(patch_features, patch_sample, patch_id, visible, proprio, texts)
+        dec = self.decode(enc, patch_sample, patch_id, hidden)
+        b, dev = proprio.shape[0], proprio.device
+        samples = torch.arange(b, device=dev)
+
+        # ---- local: translation patch logits, and a feature function for chosen patches ----
+        if self.cfg.decoder == "local":
+            ld = self.local_decoder
+            vis = patch_features[enc.rows][..., 3:7].flatten(1)  # (Nv, p^3 * 4) RGB + occupancy, no coordinates
+            emb = torch.zeros(b, self.num_patches, self.cfg.local_channels, device=dev, dtype=enc.tok.dtype)
+            emb[patch_sample[enc.rows], patch_id[enc.rows]] = ld.content_embed(vis)  # (B, P^3, c)
+            flags = torch.stack([dec.kind >= 2, dec.kind == 1], -1).to(emb.dtype)  # (B, P^3, 2) visible, hidden
+            # readout(attn @ vo + out_bias) without building the (B, P^3, d) attention output
+            readout = (dec.attn @ (dec.vo @ ld.readout.weight.T)
+                       + ld.readout(self.dec_out.bias))  # (B, P^3, c)
+            patch_logits, feats = ld(emb, readout, flags, enc.cond)
+            global_feat = [feats.amax(1)]  # (B, c)
+
+            def local_features(patches: Tensor) -> Tensor:  # (B, K) -> (B, K, hidden)
+                return self.local_decoder.patch_features(feats, emb, patches)
+        else:
+            patch_logits, global_feat = dec.coarse[..., 0], []
+
+            def local_features(patches: Tensor) -> Tensor:  # (B, K) -> (B, K, d)
+                k = patches.shape[1]
+                return self.fine(enc, dec, samples.repeat_interleave(k), patches.flatten()).reshape(b, k, -1)
+
+        # ---- heads ----
+        if offset_patch is not None:  # training: teacher forcing at the target's patch
+            local = local_features(offset_patch[:, None])[:, 0]  # (B, hidden)
+            offsets, candidates = self.offset_head(local), None  # (B, p^3)
+        else:
+            k = self.num_patches if top_patches is None else min(top_patches, self.num_patches)
+            candidates = (patch_logits.topk(k, -1).indices if k < self.num_patches
+                          else torch.arange(k, device=dev).expand(b, k))  # (B, K)
+            h = local_features(candidates)  # (B, K, hidden)
+            offsets = self.offset_head(h)  # (B, K, p^3)
+            lp = patch_logits.log_softmax(-1).gather(1, candidates)[..., None] + offsets.log_softmax(-1)
+            local = h[samples, lp.flatten(1).argmax(-1) // offsets.shape[-1]]  # (B, hidden) at the chosen patch
+        occ_voxel = rgb = None
+        if recon_rows is not None:
+            yr = self.fine(enc, dec, patch_sample[recon_rows], patch_id[recon_rows])  # (R, d)
+            occ_voxel = self.occupancy_head(yr)  # (R, p^3)
+            rgb = torch.tanh(self.rgb_head(yr)).reshape(recon_rows.numel(), self.cfg.patch**3, 3)  # (R, p^3, 3)
+        out = self.action_mlp(torch.cat([enc.cond, local, *global_feat], -1))  # (B, 3 * bins + 4)
+        nb = self.cfg.rotation_bins
+        return NetworkOutput(
+            translation_patch=patch_logits, translation_offset=offsets,
+            rotation=out[:, :3 * nb].reshape(b, 3, nb), gripper=out[:, 3 * nb:3 * nb + 2],
+            collision=out[:, 3 * nb + 2:], occupancy_patch=dec.coarse[..., 1] if occupancy else None,
+            occupancy_voxel=occ_voxel, rgb=rgb, offset_patches=candidates,
+        )
+
+    def encode(self, patch_features: Tensor, patch_sample: Tensor, patch_id: Tensor, visible: Tensor,
+               proprio: Tensor, texts: list[str]) -> Encoded:
+        """Visible occupied patches + proprio + language -> latents."""
         b, dev = proprio.shape[0], proprio.device
         d = self.cfg.token_dim
-
-        # ---- input tokens: visible occupied patches, packed per sample and padded ----
         rows = visible.nonzero().flatten()  # (Nv,) sorted by sample
         s, pid = patch_sample[rows], patch_id[rows]
         tok = self.patch_embed(patch_features[rows].flatten(1))  # (Nv, d) content of each visible patch
@@ -208,66 +394,47 @@ class PerAct3DNetwork(nn.Module):
         lang, lang_mask = self.text(texts, dev)  # (B, L, d), (B, L)
         tokens = self.input_dropout(torch.cat([lang, prop, patches], 1))  # (B, L + 1 + N, d)
         key_mask = torch.cat([lang_mask, torch.ones(b, 1, dtype=torch.bool, device=dev), patch_mask], 1)
-
-        # ---- latent transformer ----
         z = self.encoder(self.latents.expand(b, -1, -1), tokens, key_mask)  # (B, L_lat, dl)
         for layer in self.layers:
             z = layer(z)
+        lang_pool = (lang * lang_mask[..., None]).sum(1) / lang_mask.sum(1, keepdim=True).clamp(min=1)  # (B, d)
+        cond = torch.cat([z.mean(1), z.amax(1), prop[:, 0], lang_pool], -1)  # (B, 2 dl + 2 d)
+        return Encoded(z=z, tok=tok, rows=rows, prop=prop, cond=cond)
 
-        # ---- decoder, coarse: every patch ----
-        # A query is q = pos + content, content one of: empty token, mask token, a visible patch's own token.
-        # Every map of q used for all patches is linear, so it splits into a batch-independent map of the
-        # positions plus a small table of mapped contents: the (B, P^3, d) query tensor is never built.
-        n = self.num_patches
-        table = torch.cat([self.empty_token[None], self.mask_token[None], tok], 0)  # (2 + Nv, d) contents
+    def decode(self, enc: Encoded, patch_sample: Tensor, patch_id: Tensor, hidden: Tensor | None) -> Decoded:
+        """Every patch's query attends to the latents; coarse logits of every patch.
+
+        A query is q = pos + content + proprio, content one of: empty token, mask token, a visible patch's own
+        token. Every map of q used for all patches is linear, so it splits into a batch-independent map of the
+        positions plus a small table of mapped contents: the (B, P^3, d) query tensor is never built.
+        """
+        b, n, d = enc.prop.shape[0], self.num_patches, self.cfg.token_dim
+        dev, prop = enc.prop.device, enc.prop
+        s, pid = patch_sample[enc.rows], patch_id[enc.rows]
+        table = torch.cat([self.empty_token[None], self.mask_token[None], enc.tok], 0)  # (2 + Nv, d) contents
         kind = hidden.long() if hidden is not None else torch.zeros(b, n, dtype=torch.long, device=dev)
-        kind = kind.index_put((s, pid), torch.arange(rows.numel(), device=dev) + 2)  # (B, P^3) row of table
-        k, v = self.dec_kv(self.dec_norm_kv(z)).chunk(2, -1)  # (B, L_lat, dh) each
+        kind = kind.index_put((s, pid), torch.arange(enc.rows.numel(), device=dev) + 2)  # (B, P^3) row of table
+        k, v = self.dec_kv(self.dec_norm_kv(enc.z)).chunk(2, -1)  # (B, L_lat, dh) each
         # queries carry the proprio too (PerAct's decoder skip-connects its proprio-tiled input features)
         qp = self.dec_q(table)[kind] + self.dec_q(self.patch_pos) + self.dec_q(prop)  # (B, P^3, dh) = dec_q(q)
         attn = torch.softmax(qp @ k.transpose(1, 2) * k.shape[-1] ** -0.5, -1)  # (B, P^3, L_lat)
         vo = v @ self.dec_out.weight.T  # (B, L_lat, d): values already mapped to the query space
-        lang_pool = (lang * lang_mask[..., None]).sum(1) / lang_mask.sum(1, keepdim=True).clamp(min=1)  # (B, d)
-        pooled = torch.cat([z.mean(1), z.amax(1), prop[:, 0], lang_pool], -1)  # (B, 2 dl + 2 d)
-        # coarse = head(q + attn @ vo + out_bias) + q . dynamic(pooled)
+        # coarse = head(q + attn @ vo + out_bias) + q . dynamic(cond)
         w_head = self.coarse_head.weight  # (2, d)
-        w_dyn = self.coarse_dynamic(pooled).reshape(b, d, 2) * d**-0.5  # (B, d, 2) per-sample scorer
+        w_dyn = self.coarse_dynamic(enc.cond).reshape(b, d, 2) * d**-0.5  # (B, d, 2) per-sample scorer
         dyn_table = (table @ w_dyn).gather(1, kind[..., None].expand(-1, -1, 2))  # (B, P^3, 2)
         coarse = (F.linear(table, w_head)[kind] + self.coarse_head(self.patch_pos)  # head(q)
                   + attn @ (vo @ w_head.T) + self.dec_out.bias @ w_head.T  # head(attention output)
                   + dyn_table + self.patch_pos @ w_dyn  # q . dynamic, content and position parts
                   + F.linear(prop, w_head) + prop @ w_dyn)  # (B, P^3, 2); the proprio part of q, per sample
+        return Decoded(attn=attn, vo=vo, table=table, kind=kind, coarse=coarse)
 
-        def fine(rs: Tensor, ps: Tensor) -> Tensor:
-            """Decoded + refined features (R, d) of patches ps of samples rs (rows sorted by sample)."""
-            sl, _, r_max = _pack(rs, b)
-            a = torch.zeros(b, r_max, attn.shape[-1], device=dev, dtype=attn.dtype)
-            a[rs, sl] = attn[rs, ps]
-            y = table[kind[rs, ps]] + self.patch_pos[ps] + prop[rs, 0] + (a @ vo)[rs, sl] + self.dec_out.bias  # (R, d)
-            return self.fine_norm(y + self.fine_mlp(y))
-
-        samples = torch.arange(b, device=dev)
-        if offset_patch is None:  # every patch: exact argmax over all voxels at inference
-            y = table[kind] + self.patch_pos + prop + attn @ vo + self.dec_out.bias  # (B, P^3, d)
-            y = self.fine_norm(y + self.fine_mlp(y))
-            offsets = self.offset_head(y)  # (B, P^3, p^3)
-            lp = coarse[..., :1].log_softmax(1) + offsets.log_softmax(-1)  # (B, P^3, p^3) log p(voxel)
-            local = y[samples, lp.flatten(1).argmax(-1) // offsets.shape[-1]]  # (B, d) at the chosen voxel's patch
-        else:
-            local = fine(samples, offset_patch)  # (B, d) at the target's patch (teacher forcing)
-            offsets = self.offset_head(local)  # (B, p^3)
-        occ_voxel = rgb = None
-        if recon_rows is not None:
-            yr = fine(patch_sample[recon_rows], patch_id[recon_rows])  # (R, d)
-            occ_voxel = self.occupancy_head(yr)  # (R, p^3)
-            rgb = torch.tanh(self.rgb_head(yr)).reshape(recon_rows.numel(), self.cfg.patch**3, 3)  # (R, p^3, 3)
-
-        # ---- rotation / gripper / collision from pooled features ----
-        out = self.action_mlp(torch.cat([pooled, local], -1))  # (B, 3 * bins + 4)
-        nb = self.cfg.rotation_bins
-        return NetworkOutput(
-            translation_patch=coarse[..., 0], translation_offset=offsets,
-            rotation=out[:, :3 * nb].reshape(b, 3, nb), gripper=out[:, 3 * nb:3 * nb + 2],
-            collision=out[:, 3 * nb + 2:], occupancy_patch=coarse[..., 1] if occupancy else None,
-            occupancy_voxel=occ_voxel, rgb=rgb,
-        )
+    def fine(self, enc: Encoded, dec: Decoded, rs: Tensor, ps: Tensor) -> Tensor:
+        """Decoded + refined features (R, d) of patches ps of samples rs (rows sorted by sample)."""
+        b = enc.prop.shape[0]
+        sl, _, r_max = _pack(rs, b)
+        a = torch.zeros(b, r_max, dec.attn.shape[-1], device=dec.attn.device, dtype=dec.attn.dtype)
+        a[rs, sl] = dec.attn[rs, ps]
+        y = (dec.table[dec.kind[rs, ps]] + self.patch_pos[ps] + enc.prop[rs, 0] + (a @ dec.vo)[rs, sl]
+             + self.dec_out.bias)  # (R, d)
+        return self.fine_norm(y + self.fine_mlp(y))

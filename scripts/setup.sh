@@ -4,14 +4,23 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-# 1. Headless rendering: EGL from Mesa (robosuite's default on Linux), OSMesa as the fallback.
-apt_pkgs=(libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 libosmesa6)
+# 1. Headless rendering: EGL from Mesa (robosuite's default on Linux), OSMesa as the fallback. FFmpeg's shared
+#    libraries (Debian 12's FFmpeg 5), which torchcodec loads for LeRobot's video decoding: without them every
+#    LeRobot dataset load prints ~90 lines of tracebacks before it falls back to pyav.
+apt_pkgs=(libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 libosmesa6
+          libavutil57 libavcodec59 libavformat59 libavdevice59 libavfilter8 libswscale6 libswresample4)
 missing=()
 for p in "${apt_pkgs[@]}"; do dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p"); done
 if ((${#missing[@]})); then
   echo "[setup] installing apt packages: ${missing[*]}"
   SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
-  $SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${missing[@]}"
+  $SUDO apt-get update -qq
+  if ! DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${missing[@]}"; then
+    # another Debian/Ubuntu release names FFmpeg's libraries by other sonames: take them through ffmpeg
+    echo "[setup] those names are not all available here; installing ffmpeg for its shared libraries"
+    keep=(); for p in "${missing[@]}"; do [[ $p == libav* || $p == libsw* ]] || keep+=("$p"); done
+    DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${keep[@]}" ffmpeg
+  fi
 fi
 
 # 2. Python 3.12 (lerobot 0.6.1 requires it). pyenv hides python3.12 unless asked for by version.

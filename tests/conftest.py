@@ -29,6 +29,17 @@ def recorded_dataset(tmp_path_factory):
     return root
 
 
+SLOW_FIXTURES = {"recorded_dataset", "recorded"}  # these record real demos (about a minute, once per session)
+
+
+def pytest_collection_modifyitems(config, items):
+    """`-m "not slow"` is the inner loop: no recording, CLI subprocess, learning or DDP test. A test is slow when
+    it is marked so or needs a recorded dataset."""
+    for item in items:
+        if SLOW_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)
+
+
 @pytest.fixture(autouse=True)
 def _one_thread():
     """One intra-op thread: on a 2-core machine shared with other jobs, 2 OpenMP threads can run 40x slower."""

@@ -53,6 +53,7 @@ def test_train_with_in_training_eval_then_lerobot_eval(recorded_dataset, tmp_pat
     assert info["overall"]["n_episodes"] == 1 and info["overall"]["pc_success"] in (0.0, 100.0)
 
 
+@pytest.mark.slow
 def test_seed_offset_replays_training_episodes_and_eval_seeds_are_apart():
     from lerobot_peract3d.sim.keyframe_env import DrawerKeyframeEnv
     from lerobot_peract3d.sim.world import draw_episode
@@ -95,6 +96,7 @@ def test_two_process_training_on_cpu(recorded_dataset, tmp_path):
     assert (out / "checkpoints" / "000003" / "pretrained_model" / "model.safetensors").is_file()
 
 
+@pytest.mark.slow
 def test_keyframe_errors_name_the_first_failing_step():
     import numpy as np
     from scipy.spatial.transform import Rotation

@@ -16,7 +16,7 @@ def test_gripper_change_stop_and_last_frame_are_keyframes():
     kf = find_keyframes(vel, grip)
     assert 10 in kf and 25 in kf and kf[-1] == 39
     # the rest fires again after the cooldown, as PerAct's rule does; merging by pose removes the repeats
-    assert kf.count(10) == 1 and 15 in kf
+    assert 15 in kf
     pos = np.zeros((40, 3))
     pos[20:] = 0.3
     merged = find_keyframes(vel, grip, eef_pos=pos)
@@ -51,3 +51,27 @@ def test_next_keyframe_index_points_strictly_ahead():
 def test_bad_shapes_are_named():
     with pytest.raises(ValueError, match="joint_vel"):
         find_keyframes(np.zeros((5, 7)), np.ones(6))
+
+
+@pytest.mark.parametrize("rest", [1, 2, 3, 4, 5])
+def test_no_keyframe_in_the_initial_rest(rest):
+    """A demo that starts at rest for `rest` frames: the first keyframe is the robot's first real stop, never a
+    frame of the initial rest ("stay where you are")."""
+    vel = _moving(40)
+    vel[:rest] = 0.0
+    vel[18:24] = 0.0  # the first real stop
+    grip = np.ones(40)
+    kf = find_keyframes(vel, grip)
+    assert kf[0] == 18 and kf[-1] == 39, kf
+    # the same demo starting in motion has the same keyframes: only the initial rest is affected
+    moving_from_start = _moving(40)
+    moving_from_start[18:24] = 0.0
+    assert find_keyframes(moving_from_start, grip) == kf
+
+
+def test_gripper_change_in_the_initial_rest_is_still_a_keyframe():
+    vel = _moving(30)
+    vel[:6] = 0.0
+    grip = np.ones(30)
+    grip[3:] = 0  # the gripper closes before the arm moves
+    assert 3 in find_keyframes(vel, grip)

@@ -17,7 +17,7 @@ from lerobot_peract3d.losses import (  # noqa: E402
     suggest_occupancy_weights, translation_loss, weighted_bce, rgb_loss,
 )
 from lerobot_peract3d.modeling_peract3d import PerAct3DPolicy  # noqa: E402
-from lerobot_peract3d.network import PerAct3DNetwork  # noqa: E402
+from lerobot_peract3d.network import LocalDecoder, PerAct3DNetwork  # noqa: E402
 from lerobot_peract3d.text import tokenize  # noqa: E402
 from lerobot_peract3d.voxelizer import Voxelizer  # noqa: E402
 from tiny_configs import TINY_POLICY, tiny_network_config  # noqa: E402
@@ -124,32 +124,43 @@ def test_tiny_model_overfits_and_uses_language():
     assert torch.equal(action[:, 7:], batch[schema.ACTION_KEY][:, 7:])
 
 
-def _seeded_net_and_grid():
+def _seeded_net_and_grid(**overrides):
     """A tiny eval-mode network and a random 2-sample grid (64 patches) with about half of them hidden."""
     torch.manual_seed(0)
-    net = PerAct3DNetwork(tiny_network_config()).eval()
+    net = PerAct3DNetwork(tiny_network_config(**overrides)).eval()
     vox = Voxelizer((0, 0, 0, 1, 1, 1), 20, 5)(torch.rand(2, 400, 3), torch.rand(2, 400, 3) * 2 - 1)
     hidden = torch.rand(2, 64) < 0.5
     visible = ~hidden[vox.patch_sample, vox.patch_id]
     return net, vox, hidden, visible
 
 
-def test_row_decoding_matches_all_patch_decoding():
-    """The training path (fine head at chosen rows) and the inference path (every patch) agree."""
-    net, vox, hidden, visible = _seeded_net_and_grid()
+@pytest.mark.parametrize("decoder", ["local", "query"])
+def test_row_decoding_matches_all_patch_decoding(decoder):
+    """The training path (offsets at the target patch) and the inference path (every patch, or the top
+    patches) agree."""
+    net, vox, hidden, visible = _seeded_net_and_grid(decoder=decoder)
     args = (vox.patch_features, vox.patch_sample, vox.patch_id, visible, hidden, torch.randn(2, 4), ["a b", "c"])
     target = torch.tensor([vox.patch_id[0].item(), 7])  # an occupied patch and (likely) an empty one
     with torch.no_grad():
         rows = net(*args, offset_patch=target, occupancy=True, recon_rows=torch.arange(vox.patch_id.numel()))
         full = net(*args)
+        top = net(*args, top_patches=3)
     torch.testing.assert_close(rows.translation_offset, full.translation_offset[torch.arange(2), target])
     torch.testing.assert_close(rows.translation_patch, full.translation_patch)
+    # the top-3 candidates are the 3 best patches; their voxels' log-probs are the full distribution's, and
+    # best_voxel is the argmax over them (over everything when every patch is a candidate)
+    lp = full.translation_log_probs()
+    assert torch.equal(top.offset_patches, full.translation_patch.topk(3, -1).indices)
+    ids = (top.offset_patches[..., None] * 125 + torch.arange(125)).flatten(1)  # (2, 375)
+    torch.testing.assert_close(top.candidate_log_probs().flatten(1), lp.gather(1, ids))
+    assert torch.equal(top.best_voxel(), ids.gather(1, lp.gather(1, ids).argmax(-1, keepdim=True))[:, 0])
+    assert torch.equal(full.best_voxel(), lp.argmax(-1))
 
 
 def test_coarse_outputs_equal_the_naive_decoder():
     """The factorized coarse path equals head(q + attention(q)) + q . dynamic, with q = content + position +
-    proprio built explicitly."""
-    net, vox, hidden, visible = _seeded_net_and_grid()
+    proprio built explicitly (the query decoder's translation logits and both decoders' occupancy)."""
+    net, vox, hidden, visible = _seeded_net_and_grid(decoder="query")
     seen = {}
     net.layers[-1].register_forward_hook(lambda m, i, o: seen.__setitem__("z", o))
     net.patch_embed.register_forward_hook(lambda m, i, o: seen.__setitem__("tok", o))
@@ -182,3 +193,37 @@ def test_seeded_training_forward_is_deterministic():
     torch.manual_seed(6)
     c = policy(batch)[0]
     assert torch.equal(a, b) and not torch.equal(a, c)
+
+
+def test_local_decoder_is_shift_equivariant():
+    """Shift the local branch's input grids by k whole patches: its logits, features and local features shift by
+    k patches, away from the borders (where zero padding sees the shift). FiLM and weights are random."""
+    torch.manual_seed(0)
+    n, b = 40, 2  # a 40^3 patch grid, so that a +-10 patch interior is far from every border
+    cfg = tiny_network_config(voxel_size=5 * n, local_channels=4, local_coarse_channels=6)
+    dec = LocalDecoder(cfg, cond_dim=8).eval()
+    torch.nn.init.normal_(dec.film.weight, std=0.3)
+    occupied = torch.zeros(b, n, n, n, 1)
+    occupied[:, 16:21, 15:19, 17:20] = 1  # an object in the middle
+    content = torch.rand(b, n, n, n, 4) * occupied  # the content embedding
+    readout = torch.randn(b, n, n, n, 4) * occupied
+    flags = torch.cat([occupied, torch.zeros_like(occupied)], -1)
+    cond = torch.randn(b, 8)
+    shift = (2, 4, -2)  # even along every axis: the half-resolution stage sees whole cells move
+    rolled = [torch.roll(x, shift, dims=(1, 2, 3)) for x in (content, readout, flags)]
+
+    def run(c, r, f, patch):
+        logits, feats = dec(c.flatten(1, 3), r.flatten(1, 3), f.flatten(1, 3), cond)
+        ids = torch.tensor([[(patch[0] * n + patch[1]) * n + patch[2]]]).expand(b, 1)
+        local = dec.patch_features(feats, c.flatten(1, 3), ids)[:, 0]
+        return logits.reshape(b, n, n, n), feats.reshape(b, n, n, n, -1), local
+
+    near = (18, 14, 21)  # free air next to the object
+    logits, feats, local = run(content, readout, flags, near)
+    logits_s, feats_s, local_s = run(*rolled, tuple(a + k for a, k in zip(near, shift)))
+    inner = (slice(None), slice(10, 28), slice(10, 26), slice(12, 30))
+    shifted = (slice(None), slice(12, 30), slice(14, 30), slice(10, 28))
+    torch.testing.assert_close(logits_s[shifted], logits[inner], atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(feats_s[shifted], feats[inner], atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(local_s, local, atol=1e-5, rtol=1e-4)
+    assert logits[inner].std() > 1e-4  # the object shows in the logits: not a comparison of constants

@@ -1,6 +1,7 @@
 """The policy through LeRobot's own machinery: dataset -> make_policy / make_pre_post_processors -> forward,
 select_action, save_pretrained / from_pretrained, and the errors a user can hit."""
 
+import json
 import sys
 from pathlib import Path
 
@@ -166,3 +167,59 @@ def test_millimetre_stats_and_missing_features_are_refused(dataset):
     cfg.input_features = {k: f for k, f in dataset_to_policy_features(features).items() if k != schema.ACTION_KEY}
     with pytest.raises(ValueError, match="observation.wrist_extrinsics"):
         cfg.validate_features()
+
+
+def _with(good: dict, **changes) -> dict:
+    bad = dict(good)
+    for key, fn in changes.items():
+        bad[key] = fn(good[key].clone()) if isinstance(good[key], torch.Tensor) else fn(good[key])
+    return bad
+
+
+def test_unusable_observations_are_refused(dataset):
+    """Observations the policy cannot use get an error naming the key or camera, never a (constant) action."""
+    cfg, policy, pre, post = build(dataset)
+    policy.eval()
+    good = pre(first_batch(dataset, 2))
+    assert torch.isfinite(policy.select_action(good)).all()
+    d, k, e = schema.depth_key, schema.intrinsics_key, schema.extrinsics_key
+    cases = [
+        ({d(c): (lambda x: x * float("nan")) for c in schema.CAMERAS}, "no valid depth point inside the workspace"),
+        ({d(c): (lambda x: x * 0.0) for c in schema.CAMERAS}, "no valid depth point inside the workspace"),
+        ({d(c): (lambda x: -x) for c in schema.CAMERAS}, "no valid depth point inside the workspace"),
+        ({e("front"): lambda x: x * 0.0}, "observation.front_extrinsics is not a rigid"),
+        ({e("wrist"): lambda x: x * float("nan")}, "observation.wrist_extrinsics holds non-finite"),
+        ({k("left_shoulder"): lambda x: x * 0.0}, "observation.left_shoulder_intrinsics is not a pinhole"),
+        ({schema.rgb_key("front"): lambda x: x * float("nan")}, "observation.images.front holds non-finite"),
+        ({schema.STATE_KEY: lambda x: x * float("nan")}, "observation.state holds non-finite"),
+        ({"task": lambda x: None}, "'task' must be an instruction"),
+    ]
+    for changes, message in cases:
+        with pytest.raises(ValueError, match=message):
+            policy.select_action(_with(good, **changes))
+    # 64x64 images with the 128-px intrinsics: the calibration belongs to another image size
+    small = dict(good)
+    for cam in schema.CAMERAS:
+        small[schema.rgb_key(cam)] = good[schema.rgb_key(cam)][..., ::2, ::2]
+        small[d(cam)] = good[d(cam)][..., ::2, ::2]
+    with pytest.raises(ValueError, match="principal point.*another image size"):
+        policy.select_action(small)
+    empty = {key: (v[:0] if isinstance(v, (torch.Tensor, list)) else v) for key, v in good.items()}
+    with pytest.raises(ValueError, match="batch size 0"):
+        policy.select_action(empty)
+    # training refuses the same observations (a NaN loss would otherwise poison the weights)
+    policy.train()
+    with pytest.raises(ValueError, match="observation.state holds non-finite"):
+        policy.forward(_with(good, **{schema.STATE_KEY: lambda x: x * float("nan")}))
+
+
+def test_checkpoint_loading_is_strict_and_says_not_found(dataset, tmp_path):
+    cfg, policy, pre, post = build(dataset)
+    policy.save_pretrained(tmp_path)
+    config = json.loads((tmp_path / "config.json").read_text())
+    config["self_attn_layers"] = cfg.self_attn_layers + 1  # config.json disagrees with the weights
+    (tmp_path / "config.json").write_text(json.dumps(config))
+    with pytest.raises(ValueError, match=r"does not match its config.json: \d+ weights missing.*layers"):
+        PerAct3DPolicy.from_pretrained(tmp_path)
+    with pytest.raises(FileNotFoundError, match="no_such_run/pretrained_model not found"):
+        PerAct3DPolicy.from_pretrained(tmp_path / "no_such_run" / "pretrained_model")

@@ -90,6 +90,7 @@ def test_actions_point_at_the_next_keyframe(recorded):
     check_actions_point_at_the_next_keyframe(recorded)
 
 
+@pytest.mark.slow
 def test_keyframe_frames_keep_peract_replay(tmp_path, capsys):
     """--frames keyframes stores the first frame, every keyframe and every N-th frame, with next_index in rows."""
     root = tmp_path / "kf"
@@ -127,12 +128,30 @@ def test_bad_arguments_are_clear(tmp_path, recorded, capsys):
     foreign.mkdir(parents=True)
     (foreign / "info.json").write_text(json.dumps({"features": {}}))
     cases.append((_args(tmp_path / "foreign", "--resume"), "not a peract3d dataset"))
+    for bad_id in ("../x", "/abs/path", "a b"):  # ids that would escape $HF_LEROBOT_HOME, or no Hub id at all
+        cases.append((["--repo-id", bad_id, "--root", str(tmp_path / "b")], "not a Hub-style repo id"))
+    cases.append((_args("/proc/peract3d_no_such_dataset"), "cannot write in /proc"))  # read-only, even for root
     for argv, message in cases:
         assert record.main(argv) == 2
         assert message in capsys.readouterr().err, argv
     assert (tmp_path / "file").read_text() == "x"
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
 
 
+def test_a_second_recorder_on_the_same_root_stops_at_once(tmp_path, capsys):
+    import fcntl
+
+    root = tmp_path / "ds"
+    with open(tmp_path / ".ds.lock", "a+") as held:  # what a running recorder holds
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        t = time.perf_counter()
+        assert record.main(_args(root, "--episodes", "1")) == 2
+        assert time.perf_counter() - t < 5  # before any simulation
+    assert "another recorder is writing" in capsys.readouterr().err
+    assert not root.exists()
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL])
 def test_killed_mid_episode_keeps_finished_episodes(tmp_path, sig):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -141,7 +160,7 @@ def test_killed_mid_episode_keeps_finished_episodes(tmp_path, sig):
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     cmd = [sys.executable, "-m", "conversion.record", *_args(root, "--episodes", "3", "--seed", "10")]
     # a shell that starts this test in the background hands its children SIGINT ignored: give it back
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=open(tmp_path / "stderr.txt", "w"),
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     info = root / "meta" / "info.json"
     deadline = time.time() + 240
@@ -152,6 +171,8 @@ def test_killed_mid_episode_keeps_finished_episodes(tmp_path, sig):
     time.sleep(3.0)
     proc.send_signal(sig)
     proc.wait(timeout=60)
+    if sig == signal.SIGINT:  # the message counts the finished episode
+        assert "interrupted: 1 finished episodes are saved" in (tmp_path / "stderr.txt").read_text()
     ds = LeRobotDataset(REPO, root=root, depth_output_unit="m")
     assert ds.meta.total_episodes == 1
     first_len = ds.num_frames

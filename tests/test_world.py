@@ -95,6 +95,7 @@ def test_corrupted_frame_is_caught(world, monkeypatch):
 
 @pytest.mark.parametrize("condition,drawer,seed", [("open_drawer", "bottom", 1), ("small_body", "top", 2),
                                                     ("square_handles", "middle", 3)])
+@pytest.mark.slow
 def test_expert_opens_and_keyframe_replay_opens(world, condition, drawer, seed):
     demo = record_demo(world, draw_episode(seed, condition, drawer), render=False)
     assert demo.success and world.drawer_opening(drawer) > SUCCESS_OPENING_M

@@ -11,8 +11,9 @@ TINY_POLICY = dict(device="cpu", voxel_size=40, patch_size=5, num_latents=16, la
                    head_hidden_dim=64)
 
 
-def tiny_network_config() -> NetworkConfig:
+def tiny_network_config(**overrides) -> NetworkConfig:
     """A 20^3 grid (64 patches) network for the network-level tests."""
-    cfg = PerAct3DConfig(device="cpu", voxel_size=20, patch_size=5, token_dim=32, num_latents=8, latent_dim=32,
-                         self_attn_layers=1, self_heads=2, self_dim_head=16, decoder_dim_head=16, head_hidden_dim=32)
+    cfg = PerAct3DConfig(**{**dict(device="cpu", voxel_size=20, patch_size=5, token_dim=32, num_latents=8,
+                                   latent_dim=32, self_attn_layers=1, self_heads=2, self_dim_head=16,
+                                   decoder_dim_head=16, head_hidden_dim=32), **overrides})
     return NetworkConfig.from_policy_config(cfg, rotation_bins=72)

@@ -60,6 +60,8 @@ class DrawerKeyframeEnv(gym.Env):
     def __init__(self, condition: str = "open_drawer", drawer: str = "random", max_keyframes: int = schema.MAX_KEYFRAMES,
                  seed_offset: int = schema.EVAL_SEED_OFFSET, render_mode: str = "rgb_array", render_size: int = 256):
         draw_episode(0, condition, drawer)  # validates the names before any MuJoCo work
+        if max_keyframes < 1:
+            raise ValueError(f"max_keyframes must be at least 1 (actions per episode); got {max_keyframes}")
         self.condition, self.drawer, self.seed_offset = condition, drawer, seed_offset
         self.max_keyframes = max_keyframes
         self.render_mode, self.render_size = render_mode, render_size

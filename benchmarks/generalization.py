@@ -1,0 +1,290 @@
+"""Does the policy generalize to new cabinet poses? An offline measurement, no closed-loop evaluation.
+
+    python -m benchmarks.generalization                      # local vs query decoder, side by side
+    python -m benchmarks.generalization --steps 400 --decoders local
+
+1. records, unless they are there, the 10 training demos (seeds 0-9, table1's dataset) and 20 validation demos
+   (seeds from 1000: neither training seeds nor the evaluation seeds, which start at 100000);
+2. trains one policy per decoder on the training demos with a Table I config's recipe (augmentation, masking,
+   lr schedule), each in its own process on one thread (both run at once on a 2-core machine);
+3. every `--eval-every` steps scores the keyframe rows of both sets, i.e. the observations evaluation sees (the
+   first frame and the settled arm at each keyframe), against the next keyframe: translation error (cm),
+   rotation error (deg, up to the gripper's half-turn symmetry), gripper accuracy, and the distance of each
+   predicted position to the nearest *training* target of the same keyframe step. A policy that memorizes
+   lands near training targets (small distance) far from the validation targets (large error).
+Prints the learning curves and the final per-keyframe table of every decoder, side by side; writes JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+TRAIN_DATA = Path("data/open_drawer_keyframes")  # table1's training demos
+VALIDATION_DATA = Path("data/validation_keyframes")
+VALIDATION_SEED = 1000
+VALIDATION_DEMOS = 20
+STEP_NAMES = ("pregrasp", "grasp", "close", "pull", "release", "retreat")  # the expert's keyframes, in order
+
+
+def ensure_recorded(root: Path, repo_id: str, seed: int, episodes: int) -> None:
+    if (root / "meta" / "info.json").is_file():
+        return
+    cmd = [sys.executable, "-m", "conversion.record", "--repo-id", repo_id, "--root", str(root), "--episodes",
+           str(episodes), "--condition", "open_drawer", "--drawer", "random", "--seed", str(seed),
+           "--frames", "keyframes", "--every", "10"]
+    print("$ " + " ".join(cmd), flush=True)
+    subprocess.run(cmd, check=True)
+
+
+def keyframe_rows(ds) -> list[tuple[int, int]]:
+    """(dataset index, keyframe step) of every row evaluation would observe: an episode's first frame and its
+    keyframes except the last (whose next keyframe is itself)."""
+    cols = ds.hf_dataset.select_columns(["episode_index", "frame_index", "keyframe.is_keyframe",
+                                         "keyframe.next_index"]).with_format("numpy")[:]
+    ep = np.asarray(cols["episode_index"]).ravel()
+    frame = np.asarray(cols["frame_index"]).ravel()
+    is_kf = np.asarray(cols["keyframe.is_keyframe"]).ravel()
+    nxt = np.asarray(cols["keyframe.next_index"]).ravel()
+    out, step = [], {}
+    for i in range(len(ep)):
+        row_in_episode = i - int(np.argmax(ep == ep[i]))
+        if (frame[i] == 0 or is_kf[i]) and nxt[i] != row_in_episode:
+            step[ep[i]] = step.get(ep[i], -1) + 1
+            out.append((i, step[ep[i]]))
+    return out
+
+
+def load_rows(ds, indices: list[int]) -> list[dict]:
+    return [ds[i] for i in indices]
+
+
+def score(policy, rows: list[dict], steps: list[int], train_targets: dict[int, np.ndarray]) -> list[dict]:
+    """Per row: errors of select_action against the row's action (the next keyframe)."""
+    import torch
+
+    from benchmarks.keyframe_errors import step_errors
+
+    policy.eval()
+    out = []
+    with torch.inference_mode():
+        for start in range(0, len(rows), 8):
+            chunk = rows[start:start + 8]
+            batch = torch.utils.data.default_collate(chunk)
+            pred = policy.select_action(batch).numpy()
+            for r, a, k in zip(chunk, pred, steps[start:start + 8]):
+                target = r["action"].numpy()
+                e = step_errors(a, target)
+                known = train_targets.get(k)
+                e["to_training_cm"] = (float(np.linalg.norm(known - a[:3], axis=-1).min() * 100)
+                                       if known is not None else float("nan"))
+                e["step"] = k
+                out.append(e)
+    policy.train()
+    return out
+
+
+def summarize(errors: list[dict]) -> dict:
+    def stats(es):
+        pos = np.array([e["position_cm"] for e in es])
+        return {"n": len(es), "position_cm_median": float(np.median(pos)), "position_cm_mean": float(pos.mean()),
+                "within_2cm": float((pos < 2).mean()),
+                "rotation_deg_median": float(np.median([e["rotation_deg"] for e in es])),
+                "gripper_accuracy": float(np.mean([e["gripper_ok"] for e in es])),
+                "to_training_cm_median": float(np.nanmedian([e["to_training_cm"] for e in es]))}
+    per_step = {STEP_NAMES[k] if k < len(STEP_NAMES) else f"step{k}": stats([e for e in errors if e["step"] == k])
+                for k in sorted({e["step"] for e in errors})}
+    return {"all": stats(errors), "per_step": per_step}
+
+
+def scoring_sets(train_ds, val_ds) -> tuple[list[dict], list[int], list[dict], list[int], dict[int, np.ndarray]]:
+    """(training rows, training keyframe row ids, validation keyframe rows, their steps, training targets per step)."""
+    train_rows = load_rows(train_ds, list(range(len(train_ds))))
+    train_kf = keyframe_rows(train_ds)
+    val_kf = keyframe_rows(val_ds)
+    val_rows = load_rows(val_ds, [i for i, _ in val_kf])
+    targets: dict[int, list] = {}
+    for i, k in train_kf:
+        targets.setdefault(k, []).append(train_rows[i]["action"][:3].numpy())
+    return (train_rows, train_kf, val_rows, [k for _, k in val_kf],
+            {k: np.stack(v) for k, v in targets.items()})
+
+
+def score_checkpoint(checkpoint: Path, out: Path | None) -> dict:
+    """Validation scores of a saved policy (table1 reports which checkpoint they would pick)."""
+    from conversion.reader import open_dataset
+    from lerobot_peract3d.modeling_peract3d import PerAct3DPolicy
+
+    policy = PerAct3DPolicy.from_pretrained(checkpoint)
+    _, _, val_rows, val_steps, targets = scoring_sets(open_dataset("local/open_drawer", TRAIN_DATA),
+                                                      open_dataset("local/validation", VALIDATION_DATA))
+    res = summarize(score(policy, val_rows, val_steps, targets))
+    print(json.dumps(res["all"]))
+    if out:
+        out.write_text(json.dumps(res, indent=2))
+    return res
+
+
+def train_one(args: argparse.Namespace) -> int:
+    """The worker: train one decoder, score on the way, write JSON."""
+    import torch
+
+    from conversion.reader import open_dataset
+    from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
+    from lerobot_peract3d.modeling_peract3d import PerAct3DPolicy
+
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    recipe = json.loads(Path(args.config).read_text())
+    fields = {k: v for k, v in recipe["policy"].items() if k not in ("type", "push_to_hub")}
+    fields.update(device="cpu", **json.loads(args.override or "{}"))
+    fields.update(args.variant_fields)
+    policy = PerAct3DPolicy(PerAct3DConfig(**fields))
+    policy.train()
+    optimizer = policy.config.get_optimizer_preset().build(policy.get_optim_params())
+    sched_cfg = policy.config.get_scheduler_preset()
+    scheduler = sched_cfg.build(optimizer, args.steps) if sched_cfg else None
+
+    train_ds = open_dataset("local/open_drawer", TRAIN_DATA)
+    val_ds = open_dataset("local/validation", VALIDATION_DATA)
+    t0 = time.perf_counter()
+    train_rows, train_kf, val_rows, val_steps, train_targets = scoring_sets(train_ds, val_ds)
+    print(f"[{args.decoder}] loaded {len(train_rows)} training rows, {len(val_rows)} validation keyframe rows "
+          f"({time.perf_counter() - t0:.0f} s)", flush=True)
+
+    def evaluate(step: int) -> dict:
+        tr = score(policy, [train_rows[i] for i, _ in train_kf], [k for _, k in train_kf], train_targets)
+        va = score(policy, val_rows, val_steps, train_targets)
+        res = {"step": step, "train": summarize(tr), "validation": summarize(va)}
+        pg_t, pg_v = res["train"]["per_step"]["pregrasp"], res["validation"]["per_step"]["pregrasp"]
+        print(f"[{args.decoder}] step {step}: pre-grasp median error train {pg_t['position_cm_median']:.1f} cm, "
+              f"validation {pg_v['position_cm_median']:.1f} cm (to nearest training target "
+              f"{pg_v['to_training_cm_median']:.1f} cm); all keyframes validation "
+              f"{res['validation']['all']['position_cm_median']:.1f} cm, "
+              f"{100 * res['validation']['all']['within_2cm']:.0f}% within 2 cm", flush=True)
+        return res
+
+    gen = torch.Generator().manual_seed(args.seed)
+    curve, step_times = [], []
+    for step in range(1, args.steps + 1):
+        idx = torch.randint(len(train_rows), (args.batch_size,), generator=gen).tolist()
+        batch = torch.utils.data.default_collate([train_rows[i] for i in idx])
+        t = time.perf_counter()
+        loss, info = policy.forward(batch)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        if scheduler is not None:
+            scheduler.step()
+        step_times.append(time.perf_counter() - t)
+        if step % args.eval_every == 0 or step == args.steps:
+            res = evaluate(step)
+            res["loss"] = float(loss)
+            res["translation_loss"] = info["translation"]
+            curve.append(res)
+    result = {"decoder": args.decoder, "fields": args.variant_fields, "config": args.config, "override": args.override, "steps": args.steps,
+              "seconds_per_step_median": float(np.median(step_times)), "curve": curve,
+              "parameters": sum(p.numel() for p in policy.parameters())}
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps(result, indent=2))
+    return 0
+
+
+def report(results: list[dict]) -> str:
+    lines = ["Learning curves (validation pre-grasp median error, cm; training in brackets):", ""]
+    steps = sorted({c["step"] for r in results for c in r["curve"]})
+    lines.append("| step | " + " | ".join(r["decoder"] for r in results) + " |")
+    lines.append("|---|" + "---|" * len(results))
+    for s in steps:
+        cells = []
+        for r in results:
+            c = next((c for c in r["curve"] if c["step"] == s), None)
+            cells.append("-" if c is None else
+                         f"{c['validation']['per_step']['pregrasp']['position_cm_median']:.1f} "
+                         f"({c['train']['per_step']['pregrasp']['position_cm_median']:.1f})")
+        lines.append(f"| {s} | " + " | ".join(cells) + " |")
+    lines += ["", "Final, per keyframe step (validation demos; training demos' median error in brackets):", "",
+              "| decoder | step | n | position cm median (train) | within 2 cm | rotation deg median | gripper acc "
+              "| to nearest training target cm |", "|---|---|---|---|---|---|---|---|"]
+    for r in results:
+        last = r["curve"][-1]
+        for name, v in [*last["validation"]["per_step"].items(), ("all", last["validation"]["all"])]:
+            t = last["train"]["per_step"].get(name, last["train"]["all"] if name == "all" else None)
+            lines.append(f"| {r['decoder']} | {name} | {v['n']} | {v['position_cm_median']:.1f} "
+                         f"({t['position_cm_median']:.1f}) | {100 * v['within_2cm']:.0f}% | "
+                         f"{v['rotation_deg_median']:.1f} | {v['gripper_accuracy']:.2f} | "
+                         f"{v['to_training_cm_median']:.1f} |")
+    lines += ["", "Seconds per training step (batch %s, 1 thread, median): " % results[0].get("batch_size", 8)
+              + ", ".join(f"{r['decoder']} {r['seconds_per_step_median']:.2f}" for r in results)]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.generalization", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--decoders", nargs="+", default=["query", "local"],
+                    help="variants to train: 'query', 'local' or a name given with --variant")
+    ap.add_argument("--variant", action="append", default=[], metavar="NAME=JSON",
+                    help='a named set of policy fields, e.g. local5=\'{"decoder": "local", "local_skip_radius": 2}\'')
+    ap.add_argument("--config", default="configs/masked_reconstruction.json", help="the recipe to train with")
+    ap.add_argument("--override", default=None, help="JSON of policy fields to override, e.g. '{\"augment\": false}'")
+    ap.add_argument("--steps", type=int, default=1000)
+    ap.add_argument("--eval-every", type=int, default=250)
+    ap.add_argument("--batch-size", type=int, default=8)
+    ap.add_argument("--seed", type=int, default=1000)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--jobs", type=int, default=2, help="decoders trained at once (one process each)")
+    ap.add_argument("--out", type=Path, default=Path("outputs/generalization"))
+    ap.add_argument("--checkpoint", type=Path, default=None,
+                    help="only score this pretrained_model folder on the validation demos (JSON to --json)")
+    ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    variants = {"query": {"decoder": "query"}, "local": {"decoder": "local"}}
+    for v in args.variant:
+        name, _, fields = v.partition("=")
+        variants[name] = json.loads(fields)
+    unknown = [d for d in args.decoders + ([args.worker] if args.worker else []) if d not in variants]
+    if unknown:
+        ap.error(f"unknown variants {unknown}: define them with --variant NAME=JSON")
+    if args.checkpoint:
+        score_checkpoint(args.checkpoint, args.json)
+        return 0
+    if args.worker:
+        args.decoder, args.json = args.worker, str(args.out / f"{args.worker}.json")
+        args.variant_fields = variants[args.worker]
+        return train_one(args)
+
+    ensure_recorded(TRAIN_DATA, "local/open_drawer", 0, 10)
+    ensure_recorded(VALIDATION_DATA, "local/validation", VALIDATION_SEED, VALIDATION_DEMOS)
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": str(args.threads)}
+    procs, pending = [], list(args.decoders)
+    while pending or procs:
+        while pending and len(procs) < args.jobs:
+            d = pending.pop(0)
+            cmd = [sys.executable, "-m", "benchmarks.generalization", "--worker", d, "--config", args.config,
+                   "--steps", str(args.steps), "--eval-every", str(args.eval_every), "--batch-size",
+                   str(args.batch_size), "--seed", str(args.seed), "--threads", str(args.threads),
+                   "--out", str(args.out)] + (["--override", args.override] if args.override else [])
+            cmd += [f"--variant={v}" for v in args.variant]
+            procs.append((d, subprocess.Popen(cmd, env=env)))
+        d, p = procs[0]
+        if p.wait():
+            raise RuntimeError(f"the {d} worker failed (exit {p.returncode})")
+        procs.pop(0)
+    results = [json.loads((args.out / f"{d}.json").read_text()) for d in args.decoders]
+    text = report(results)
+    print("\n" + text)
+    (args.out / "generalization.md").write_text(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
