@@ -96,7 +96,7 @@ def _ours(args, queue) -> None:
     batch, single, t_data, source = _batches(args, n_batches=10)
     rss_imports = _rss_mb()
     torch.manual_seed(0)
-    policy = PerAct3DPolicy(PerAct3DConfig(device="cpu", reconstruction=args.reconstruction))
+    policy = PerAct3DPolicy(PerAct3DConfig(device="cpu", reconstruction=args.reconstruction, decoder=args.decoder))
     opt = torch.optim.AdamW(policy.get_optim_params(), lr=5e-4, weight_decay=1e-6)
 
     def train_step():
@@ -197,6 +197,7 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--reconstruction", default="masked", choices=["none", "full", "masked"])
+    ap.add_argument("--decoder", default="local", choices=["local", "query"], help="peract3d's translation decoder")
     default_ds = REPO / "data" / "open_drawer"
     ap.add_argument("--dataset", type=Path, default=default_ds if (default_ds / "meta").is_dir() else None,
                     help="recorded LeRobotDataset root (default data/open_drawer when it exists)")
@@ -211,7 +212,7 @@ def main() -> None:
     dense = None if args.skip_dense else _run(_dense, args)
     b = args.batch
     print(f"== peract3d vs dense PerAct-style baseline: {ours['threads']} torch thread(s), inputs: {ours['source']}")
-    print(f"   peract3d: {ours['params'] / 1e6:.2f} M params, 100^3 grid, reconstruction {args.reconstruction}; "
+    print(f"   peract3d: {ours['params'] / 1e6:.2f} M params, 100^3 grid, reconstruction {args.reconstruction}, {args.decoder} decoder; "
           + ("dense baseline skipped" if dense is None else
              f"dense: {dense['params'] / 1e6:.2f} M params, {args.dense_grid}^3 grid, action losses only"))
     rows = [("training step, batch %d" % b, f"{ours['train'] * 1e3:.0f} ms ({args.repeats} repeats)",

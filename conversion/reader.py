@@ -47,6 +47,79 @@ def check_schema(root: Path) -> None:
                               f"expected {list(ft['shape'])}")
 
 
+class DatasetError(ValueError):
+    """A dataset whose files disagree with each other (an interrupted write, a deleted or truncated file)."""
+
+
+def dataset_problems(root: Path) -> list[str]:
+    """Cross-check a local LeRobot v3 dataset's files without loading it: meta/info.json against meta/episodes,
+    the data files (readable, rows = total_frames, each episode's rows in its file) and the videos (present,
+    readable, long enough). Returns one line per problem; [] means consistent."""
+    import pyarrow.parquet as pq
+
+    root = Path(root)
+    info_path = root / "meta" / "info.json"
+    try:
+        info = json.loads(info_path.read_text())
+    except (OSError, ValueError) as e:
+        return [f"{info_path} is unreadable ({e})"]
+    problems: list[str] = []
+    episodes: list[dict] = []
+    for f in sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet")):
+        try:
+            t = pq.read_table(f)
+        except Exception as e:  # noqa: BLE001 (pyarrow raises several types for a truncated file)
+            problems.append(f"{f.relative_to(root)} is unreadable ({type(e).__name__}: {e})")
+            continue
+        episodes += t.select([c for c in t.column_names if not c.startswith("stats/")]).to_pylist()
+    n_ep = info.get("total_episodes", 0)
+    if len(episodes) != n_ep:
+        problems.append(f"meta/info.json counts {n_ep} episodes but meta/episodes holds {len(episodes)}")
+    rows: dict[str, int] = {}
+    for f in sorted((root / "data").glob("chunk-*/file-*.parquet")):
+        rel = str(f.relative_to(root))
+        try:
+            rows[rel] = pq.read_metadata(f).num_rows
+        except Exception as e:  # noqa: BLE001
+            problems.append(f"{rel} is unreadable ({type(e).__name__}: {e})")
+    if not any("data/" in p and "unreadable" in p for p in problems) and sum(rows.values()) != info.get("total_frames"):
+        problems.append(f"meta/info.json counts {info.get('total_frames')} frames but the data files hold "
+                        f"{sum(rows.values())}")
+    used: set[str] = set()
+    for ep in sorted(episodes, key=lambda e: e["episode_index"]):
+        rel = info["data_path"].format(chunk_index=ep["data/chunk_index"], file_index=ep["data/file_index"])
+        used.add(rel)
+        if not (root / rel).is_file():
+            problems.append(f"episode {ep['episode_index']}'s data file {rel} is missing")
+        if ep["dataset_to_index"] - ep["dataset_from_index"] != ep["length"]:
+            problems.append(f"episode {ep['episode_index']}'s row range does not match its length")
+        for key in [k for k, ft in info.get("features", {}).items() if ft.get("dtype") == "video"]:
+            video = root / info["video_path"].format(video_key=key, chunk_index=ep[f"videos/{key}/chunk_index"],
+                                                     file_index=ep[f"videos/{key}/file_index"])
+            problem = _video_problem(video, float(ep[f"videos/{key}/to_timestamp"]))
+            if problem:
+                problems.append(f"episode {ep['episode_index']}'s video {video.relative_to(root)} {problem}")
+    for rel in sorted(set(rows) - used):
+        problems.append(f"{rel} holds {rows[rel]} rows of no episode in meta/episodes (an interrupted write)")
+    return problems
+
+
+def _video_problem(path: Path, needed_s: float) -> str | None:
+    import av
+
+    if not path.is_file() or path.stat().st_size == 0:
+        return "is missing or empty"
+    try:
+        with av.open(str(path)) as container:
+            stream = container.streams.video[0]
+            seconds = float(stream.duration * stream.time_base) if stream.duration else float(container.duration or 0) / 1e6
+    except Exception as e:  # noqa: BLE001
+        return f"is unreadable ({type(e).__name__})"
+    if seconds + 0.1 < needed_s:
+        return f"is {seconds:.2f} s long, shorter than the {needed_s:.2f} s its episodes need (truncated)"
+    return None
+
+
 def recorded_seeds(root: Path) -> list[int]:
     """Seeds of the episodes already in a dataset (read from its parquet data, no LeRobot needed)."""
     import pyarrow.parquet as pq
@@ -62,6 +135,10 @@ def open_dataset(repo_id: str, root: str | Path | None = None, **kwargs):
     """A LeRobotDataset of this schema with depth in metres (LeRobot's default unit is millimetres)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    if root is not None and (Path(root) / "meta" / "info.json").is_file():
+        problems = dataset_problems(Path(root))
+        if problems:
+            raise DatasetError(f"{root} is inconsistent:\n  - " + "\n  - ".join(problems))
     ds = LeRobotDataset(repo_id, root=root, depth_output_unit="m", **kwargs)
     check_schema(Path(ds.root))
     return ds

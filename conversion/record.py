@@ -22,7 +22,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from conversion.reader import METADATA_FILE, SCHEMA_NAME, SCHEMA_VERSION, SchemaError, check_schema, recorded_seeds
+from conversion.reader import (
+    METADATA_FILE, SCHEMA_NAME, SCHEMA_VERSION, SchemaError, check_schema, dataset_problems, recorded_seeds,
+)
 from lerobot_peract3d import schema
 from lerobot_peract3d.keyframes import next_keyframe_index
 
@@ -88,6 +90,12 @@ def check_args(args: argparse.Namespace) -> None:
             check_schema(root)
         except SchemaError as e:
             raise RecordError(f"--resume: {e}") from e
+        problems = dataset_problems(root)
+        if problems:
+            raise RecordError(
+                f"--resume: {root} is inconsistent, so nothing was written:\n  - " + "\n  - ".join(problems)
+                + "\nIts files disagree after an interrupted write or a deleted file. Record into a new --root, or "
+                "restore the listed files; LeRobot's tools cannot open it either until then.")
         kept = frame_selection(root)
         if kept != (args.frames, args.every if args.frames == "keyframes" else None):
             raise RecordError(f"--resume: {root} keeps frames {kept}; pass --frames {kept[0]}"

@@ -25,6 +25,44 @@ class PerAct3DConfig(PreTrainedConfig):
 
     The dataset's `action` column already is the next keyframe, so no delta indices are requested.
     Depth, calibration and actions must reach the policy in physical units: every normalization is IDENTITY.
+
+    Args:
+        n_obs_steps: frames per observation; PerAct uses the current one only (must be 1).
+        normalization_mapping: LeRobot's per-feature-type normalization; IDENTITY keeps metres and pixels.
+        cameras: which of schema.CAMERAS to fuse (PerAct: front, left/right shoulder, wrist).
+        scene_bounds: workspace box (x_min, y_min, z_min, x_max, y_max, z_max), world metres; a 1 m cube as PerAct.
+        voxel_size: voxels per axis of the grid (paper: 100, i.e. 1 cm voxels).
+        patch_size: voxels per patch edge (paper: 5, so 20^3 = 8000 patches).
+        max_depth_m: depth at or beyond this, metres, is no return (sky, far wall) and is never voxelized.
+        token_dim: width of patch, proprio and language tokens (PerAct: 64 + 64 proprio).
+        num_latents, latent_dim: the Perceiver's latent array (paper: 64 x 64; PerAct: 2048 x 512).
+        cross_heads, cross_dim_head: the encoder cross-attention (PerAct: 1 head x 64).
+        self_attn_layers, self_heads, self_dim_head: the latent transformer (PerAct: 6 layers, 8 heads x 64).
+        decoder_dim_head: width of the single-head patch-query decoder attention.
+        decoder_ff_mult: hidden width multiple of the reconstruction feature MLP.
+        head_hidden_dim: width of the rotation/gripper/collision MLP.
+        input_dropout, attn_dropout: PerAct's 0.1 each.
+        rotation_resolution_deg: euler bin width, degrees (PerAct: 5, so 72 bins per axis).
+        text_vocab_size, text_max_len: the hashed-word instruction encoder (text.py).
+        decoder: translation decoder, "local" (3D conv U-Net over the patch grid, shared weights) or "query"
+            (linear in each patch's decoded query; kept to measure against: it memorizes training poses).
+        local_channels: conv channels at the patch grid (5 cm cells).
+        local_coarse_channels: conv channels at half that resolution (10 cm cells).
+        local_hidden_dim: width of the local feature at a patch (offsets; rotation, gripper, collision).
+        local_skip_radius: the offsets see the voxel content of the patches within this many patches.
+        inference_patches: select_action computes in-patch offsets at this many most likely patches.
+        reconstruction: "none" (PerAct), "full" or "masked" (the paper's rows).
+        mask_ratio: fraction of patches hidden on a masked sample (paper: 0.8).
+        mask_sample_fraction: fraction of a batch's samples that are masked (paper: 0.5).
+        patch_occupancy_class_weight, occupancy_class_weight: eq. 1's w at the patch and voxel levels.
+        *_loss_weight: weights of the six loss terms (PerAct and the paper: 1 each).
+        augment: PerAct's SE(3) augmentation in training.
+        aug_translation_m: translation range per axis, metres (PerAct: 0.125).
+        aug_yaw_deg, aug_yaw_step_deg: yaw range and step, degrees (PerAct: +-45 in 5-degree steps).
+        aug_max_tries: draws before a sample is left unaugmented (PerAct resamples when the target leaves the grid).
+        optimizer_lr, optimizer_weight_decay, optimizer_betas: AdamW (PerAct: LAMB, lr 5e-4, weight decay 1e-6).
+        scheduler_warmup_steps, scheduler_decay_steps, scheduler_decay_lr: linear warm-up, then cosine decay
+            (LeRobot's cosine_decay_with_warmup; warm-up 0 = constant lr as PerAct).
     """
 
     n_obs_steps: int = 1
@@ -65,7 +103,7 @@ class PerAct3DConfig(PreTrainedConfig):
     local_channels: int = 16  # conv channels at the patch grid (20^3, 5 cm cells)
     local_coarse_channels: int = 32  # conv channels at half that resolution (10^3, 10 cm cells)
     local_hidden_dim: int = 64  # the local feature at a patch (offsets, rotation/gripper/collision)
-    local_skip_radius: int = 1  # the offsets see the voxel content of the patches within +-this many patches
+    local_skip_radius: int = 2  # the offsets see the voxel content of the patches within +-this many patches
     inference_patches: int = 8  # select_action computes in-patch offsets at this many most likely patches
 
     # objectives

@@ -230,3 +230,35 @@ def test_inspect_draws_the_fused_cloud(recorded, tmp_path):
     img = np.asarray(Image.open(out).convert("RGB"))
     assert img.shape[0] > 400 and img.std() > 10  # a real picture, not a blank canvas
     assert inspect.main([str(recorded), "--episode", "0", "--frame", "99999", "--out", str(out)]) == 2
+
+
+@pytest.mark.parametrize("damage", ["truncated data file", "episode count ahead of the metadata", "deleted data file"])
+def test_resume_refuses_an_inconsistent_dataset_and_overwrites_nothing(recorded, tmp_path, capsys, damage):
+    """The states an interrupted write (or a user) leaves: --resume refuses, names the problem, writes nothing;
+    open_dataset says the same instead of LeRobot's DatasetGenerationError or a Hub fallback."""
+    import shutil
+
+    from conversion.reader import DatasetError, open_dataset
+
+    root = tmp_path / "ds"
+    shutil.copytree(recorded, root)
+    last = sorted((root / "data").glob("chunk-*/file-*.parquet"))[-1]
+    info_path = root / "meta" / "info.json"
+    if damage == "truncated data file":
+        last.write_bytes(last.read_bytes()[: last.stat().st_size // 2])
+        expected = f"{last.relative_to(root)} is unreadable"
+    elif damage == "episode count ahead of the metadata":
+        info = json.loads(info_path.read_text())
+        info["total_episodes"] += 1
+        info_path.write_text(json.dumps(info))
+        expected = "counts 3 episodes but meta/episodes holds 2"
+    else:
+        last.unlink()
+        expected = f"data file {last.relative_to(root)} is missing"
+    before = {p: p.read_bytes() for p in root.rglob("*") if p.is_file()}
+    assert record.main(_args(root, "--episodes", "1", "--resume")) == 2
+    err = capsys.readouterr().err
+    assert "is inconsistent, so nothing was written" in err and expected in err, err
+    assert {p: p.read_bytes() for p in root.rglob("*") if p.is_file()} == before
+    with pytest.raises(DatasetError, match=expected.replace(".", r"\.")):
+        open_dataset(REPO, root)
