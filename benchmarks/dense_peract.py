@@ -21,6 +21,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from lerobot_peract3d.network import Block
+from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
 from lerobot_peract3d.text import TextEncoder
 
 
@@ -41,7 +42,7 @@ class DensePerAct(nn.Module):
         self.input_conv = _conv(10, c, 1)
         self.patchify = _conv(c, c, patch, stride=patch)
         self.proprio = nn.Sequential(nn.Linear(proprio_dim, c), nn.LeakyReLU(0.02))
-        self.text = TextEncoder(d)
+        self.text = TextEncoder(d, PerAct3DConfig.text_vocab_size, PerAct3DConfig.text_max_len)
         self.pos = nn.Parameter(torch.randn(n_tokens, d) * 0.02)
         self.latents = nn.Parameter(torch.randn(num_latents, latent_dim) * 0.02)
         self.encoder = Block(latent_dim, d, 1, cross_dim_head, dropout)

@@ -27,7 +27,7 @@ def replay(world: CabinetWorld, demo) -> bool:
     gripper_open = True
     for action in demo.keyframe_actions():
         gripper_open = execute_keyframe(world, action, gripper_open)
-    return bool(world._check_success())
+    return world.success()
 
 
 def step_times(world: CabinetWorld, n: int = 40) -> tuple[float, float]:

@@ -32,12 +32,14 @@ def _rss_mb() -> float:
 
 
 def _timeit(fn, repeats: int, warmup: bool = True) -> float:
+    """Mean seconds per call, by torch.utils.benchmark's Timer at the process's thread count."""
+    import torch
+    from torch.utils.benchmark import Timer
+
     if warmup:
         fn()
-    t0 = time.perf_counter()
-    for _ in range(repeats):
-        fn()
-    return (time.perf_counter() - t0) / repeats
+    timer = Timer(stmt="fn()", globals={"fn": fn}, num_threads=torch.get_num_threads())
+    return timer.timeit(repeats).mean
 
 
 def _batches(args, n_batches: int):
@@ -47,11 +49,10 @@ def _batches(args, n_batches: int):
     from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
 
     if args.dataset is None:
-        sys.path.insert(0, str(REPO / "tests"))
-        from peract3d_scene import frame, to_policy_batch
+        from benchmarks.synthetic_scene import frame, to_policy_batch
 
         frames = [frame(box_centre=(0.05 + 0.03 * i, 0.02 * i, 0.9), seed=i) for i in range(args.batch)]
-        return to_policy_batch(frames), to_policy_batch(frames[:1]), None, "synthetic box scene (tests)"
+        return to_policy_batch(frames), to_policy_batch(frames[:1]), None, "synthetic box scene (benchmarks/synthetic_scene.py)"
 
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies.factory import make_pre_post_processors
@@ -92,6 +93,7 @@ def _ours(args, queue) -> None:
     torch.set_num_threads(args.threads)
     from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
     from lerobot_peract3d.modeling_peract3d import PerAct3DPolicy
+    from lerobot_peract3d.observation import batch_to_points
 
     batch, single, t_data, source = _batches(args, n_batches=10)
     rss_imports = _rss_mb()
@@ -110,7 +112,8 @@ def _ours(args, queue) -> None:
         policy.eval()
         policy.select_action(single)
 
-    points, colors, valid, _, _ = policy._observation(batch)
+    obs = batch_to_points(batch, policy.config)
+    points, colors, valid = obs.points, obs.colors, obs.valid
     t_vox = _timeit(lambda: policy.voxelizer(points, colors, valid), args.repeats)
     t_train = _timeit(train_step, args.repeats)
     t_act = _timeit(act, args.repeats * 4)
@@ -127,20 +130,20 @@ def _dense(args, queue) -> None:
     from benchmarks.dense_peract import DensePerAct
     from lerobot_peract3d.action_codec import ActionCodec
     from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
-    from lerobot_peract3d.modeling_peract3d import PerAct3DPolicy
+    from lerobot_peract3d.observation import batch_to_points
     from lerobot_peract3d.voxelizer import Voxelizer
 
     batch, single, _, source = _batches(args, n_batches=0 if args.dataset is None else 1)
     rss_imports = _rss_mb()
     g = args.dense_grid
     cfg = PerAct3DConfig(device="cpu", voxel_size=g)
-    reader = PerAct3DPolicy(cfg)  # only for its batch -> points/proprio/task reading (_observation)
     vox = Voxelizer(cfg.scene_bounds, g, cfg.patch_size)
     codec = ActionCodec(cfg.scene_bounds, g, cfg.rotation_resolution_deg)
     torch.manual_seed(0)
     net = DensePerAct(grid=g)
     opt = torch.optim.AdamW(net.parameters(), lr=5e-4, weight_decay=1e-6)
-    points, colors, valid, proprio, tasks = reader._observation(single)
+    obs = batch_to_points(single, cfg)
+    points, colors, valid, proprio, tasks = obs.points, obs.colors, obs.valid, obs.proprio, obs.tasks
     t_dense = _timeit(lambda: vox(points, colors, valid).dense(), 1)
     tg = codec.encode(single["action"].float().reshape(-1, 9))
 
@@ -155,8 +158,8 @@ def _dense(args, queue) -> None:
     @torch.no_grad()
     def act():
         net.eval()
-        p, c, v, prop, tk = reader._observation(single)
-        trans, other = net(vox(p, c, v).dense(), prop, tk)
+        o = batch_to_points(single, cfg)
+        trans, other = net(vox(o.points, o.colors, o.valid).dense(), o.proprio, o.tasks)
         flat = trans.argmax(-1)
         ijk = torch.stack([flat // (g * g), (flat // g) % g, flat % g], -1)
         nb = codec.num_rotation_bins

@@ -29,17 +29,18 @@ from pathlib import Path
 
 from scipy.stats import binomtest
 
+from lerobot_peract3d.cards import PAPER_TABLE_I
 from lerobot_peract3d.schema import CONDITIONS
 
 ROWS = {  # row name -> (config file, the paper's Table I row)
-    "PerAct": ("configs/peract_baseline.json", [60, 10, 10, 40, 0, 60]),
-    "w/ Full Reconstruction": ("configs/full_reconstruction.json", [70, 60, 20, 80, 0, 90]),
-    "w/ Masked Reconstruction": ("configs/masked_reconstruction.json", [90, 10, 20, 90, 0, 80]),
+    PAPER_TABLE_I[mode][0]: (f"configs/{stem}.json", PAPER_TABLE_I[mode][1])
+    for mode, stem in (("none", "peract_baseline"), ("full", "full_reconstruction"), ("masked", "masked_reconstruction"))
 }
 REPO_ID = "local/open_drawer"
 DEMOS = 10
 DEMO_AUGMENTATION_EVERY = 10  # PerAct's demo augmentation: every 10th frame besides the keyframes
 SELECTION_CHECKPOINTS = 2  # checkpoints per row scored on the training episodes
+EVAL_SEED = 1000  # lerobot-eval's --seed: episode i of a cell has seed EVAL_SEED_OFFSET + EVAL_SEED + i
 BIN = Path(sys.executable).parent
 
 
@@ -101,7 +102,7 @@ def main(argv=None) -> int:
              "--episodes", str(DEMOS), "--condition", "open_drawer", "--drawer", "random", "--seed", "0",
              "--frames", "keyframes", "--every", str(DEMO_AUGMENTATION_EVERY)], out / "record.log")
     from conversion.reader import recorded_seeds
-    from conversion.record import frame_selection
+    from conversion.reader import frame_selection
 
     if frame_selection(args.data) != ("keyframes", DEMO_AUGMENTATION_EVERY):
         raise RuntimeError(f"{args.data} was recorded with frames {frame_selection(args.data)}; the configs train on "
@@ -143,7 +144,7 @@ def main(argv=None) -> int:
         cells = {}
         with ThreadPoolExecutor(workers) as pool:  # each lerobot-eval is its own process
             runs = {c: pool.submit(evaluate, best / "pretrained_model", c, eval_episodes, out / stem / f"eval_{c}",
-                                   seed=1000, threads=threads) for c in args.conditions}
+                                   seed=EVAL_SEED, threads=threads) for c in args.conditions}
         for condition in args.conditions:
             ok = runs[condition].result()
             lo, hi = wilson(sum(ok), len(ok))

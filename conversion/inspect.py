@@ -7,31 +7,24 @@ the workspace bounds, with the next keyframe's gripper pose marked.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
+import torch
 
 
 def fused_cloud(item: dict, bounds) -> tuple[np.ndarray, np.ndarray]:
-    """(N, 3) world points and (N, 3) colours in [0, 1] from every camera, cropped to `bounds`."""
-    from lerobot_peract3d import schema
-    from lerobot_peract3d.geometry import depth_to_world_points, valid_depth_mask
+    """(N, 3) world points and (N, 3) colours in [0, 1] from every camera, cropped to `bounds`: what the
+    policy's own reader (observation.batch_to_points) makes of the frame."""
+    from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
+    from lerobot_peract3d.observation import batch_to_points
 
-    pts, cols = [], []
-    for cam in schema.CAMERAS:
-        depth = item[schema.depth_key(cam)].float().reshape(1, 1, schema.IMAGE_HEIGHT, schema.IMAGE_WIDTH)
-        p = depth_to_world_points(depth, item[schema.intrinsics_key(cam)][None].float(),
-                                  item[schema.extrinsics_key(cam)][None].float())[0]
-        ok = valid_depth_mask(depth).reshape(-1)
-        rgb = item[schema.rgb_key(cam)].float().permute(1, 2, 0).reshape(-1, 3)
-        pts.append(p[ok].numpy())
-        cols.append(rgb[ok].numpy())
-    pts, cols = np.concatenate(pts), np.concatenate(cols)
-    lo, hi = np.array(bounds[:3]), np.array(bounds[3:])
-    inside = np.all((pts >= lo) & (pts < hi), axis=1)
-    return pts[inside], np.clip(cols[inside], 0, 1)
+    obs = batch_to_points(item, PerAct3DConfig(device="cpu", scene_bounds=list(bounds)))
+    pts, cols = obs.points[0], (obs.colors[0] + 1) / 2
+    lo, hi = torch.tensor(bounds[:3]), torch.tensor(bounds[3:])
+    keep = obs.valid[0] & ((pts >= lo) & (pts < hi)).all(-1)
+    return pts[keep].numpy(), cols[keep].clamp(0, 1).numpy()
 
 
 def main(argv=None) -> int:
@@ -49,7 +42,7 @@ def main(argv=None) -> int:
     import matplotlib.pyplot as plt
     from scipy.spatial.transform import Rotation
 
-    from conversion.reader import METADATA_FILE, SchemaError, open_dataset
+    from conversion.reader import SchemaError, dataset_metadata, open_dataset
 
     info_path = args.root / "meta" / "info.json"
     if not info_path.is_file():
@@ -65,7 +58,7 @@ def main(argv=None) -> int:
               file=sys.stderr)
         return 2
     item = ds[args.frame]
-    bounds = json.loads((args.root / METADATA_FILE).read_text())["workspace_bounds"]
+    bounds = dataset_metadata(args.root)["workspace_bounds"]
     pts, cols = fused_cloud(item, bounds)
     from lerobot_peract3d import schema
 

@@ -12,32 +12,50 @@ check and makes metres the depth unit, which the policy requires.
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
 
 from lerobot_peract3d import schema
 
-METADATA_FILE = "meta/peract3d.json"  # our schema's name, version, workspace bounds, condition names
-SCHEMA_NAME = "peract3d-drawer"
-SCHEMA_VERSION = 1
+METADATA_FILE, SCHEMA_NAME, SCHEMA_VERSION = schema.METADATA_FILE, schema.SCHEMA_NAME, schema.SCHEMA_VERSION
 
 
 class SchemaError(ValueError):
     """A dataset that is not of this schema; the message names the file, feature or shape at fault."""
 
 
+def dataset_metadata(root: Path) -> dict:
+    """Our dataset-level facts: meta/peract3d.json, or for a dataset that LeRobot's tools rewrote (which drop
+    that file), the same facts from the features' `info` (schema marker, frame selection)."""
+    root = Path(root)
+    path = root / METADATA_FILE
+    if path.is_file():
+        return json.loads(path.read_text())
+    features = json.loads((root / "meta" / "info.json").read_text()).get("features", {})
+    marker = features.get(schema.intrinsics_key(schema.CAMERAS[0]), {}).get("info") or {}
+    if "schema" not in marker:
+        raise SchemaError(f"{root} is not a peract3d dataset ({METADATA_FILE} is missing and its features carry "
+                          f"no peract3d schema marker)")
+    selection = features.get(schema.IS_KEYFRAME_KEY, {}).get("info") or {}
+    return {"schema": marker["schema"], "version": marker.get("schema_version"),
+            "frames": selection.get("frames", "all"), "every": selection.get("every"),
+            "workspace_bounds": list(schema.WORKSPACE_BOUNDS), "cameras": list(schema.CAMERAS),
+            "rgb_video": features.get(schema.rgb_key(schema.CAMERAS[0]), {}).get("dtype") == "video"}
+
+
 def check_schema(root: Path) -> None:
     """Raise SchemaError unless `root` holds a dataset of this schema (its features and shapes included)."""
-    meta_path = root / METADATA_FILE
-    if not meta_path.is_file():
-        raise SchemaError(f"{root} is not a peract3d dataset ({METADATA_FILE} is missing)")
-    meta = json.loads(meta_path.read_text())
-    if meta.get("schema") != SCHEMA_NAME or meta.get("version") != SCHEMA_VERSION:
-        raise SchemaError(f"{root} has schema {meta.get('schema')!r} v{meta.get('version')}, "
-                          f"this code reads and writes {SCHEMA_NAME!r} v{SCHEMA_VERSION}")
+    root = Path(root)
+    meta = dataset_metadata(root)
+    version = meta.get("version")
+    if meta.get("schema") != SCHEMA_NAME or version not in schema.READABLE_SCHEMA_VERSIONS:
+        raise SchemaError(f"{root} has schema {meta.get('schema')!r} v{version}, this code reads "
+                          f"{SCHEMA_NAME!r} v{schema.READABLE_SCHEMA_VERSIONS} and writes v{SCHEMA_VERSION}")
     info = json.loads((root / "meta" / "info.json").read_text())
-    expected = schema.dataset_features(use_videos=meta.get("rgb_video", False))
+    expected = {k: ft for k, ft in schema.dataset_features(use_videos=meta.get("rgb_video", False)).items()
+                if schema.FEATURES_SINCE.get(k, 0) <= version}
     missing = sorted(set(expected) - set(info.get("features", {})))
     if missing:
         raise SchemaError(f"{root} lacks features {missing}")
@@ -120,13 +138,19 @@ def _video_problem(path: Path, needed_s: float) -> str | None:
     return None
 
 
+def frame_selection(root: Path) -> tuple[str, int | None]:
+    """(frames mode, every) a dataset was recorded with (datasets from before the option kept all frames)."""
+    meta = dataset_metadata(root)
+    return meta.get("frames", "all"), meta.get("every")
+
+
 def recorded_seeds(root: Path) -> list[int]:
     """Seeds of the episodes already in a dataset (read from its parquet data, no LeRobot needed)."""
     import pyarrow.parquet as pq
 
     seeds: set[int] = set()
     for f in sorted((root / "data").glob("chunk-*/file-*.parquet")):
-        col = pq.read_table(f, columns=["episode.seed"]).column("episode.seed").to_pylist()
+        col = pq.read_table(f, columns=[schema.EPISODE_SEED_KEY]).column(schema.EPISODE_SEED_KEY).to_pylist()
         seeds.update(int(np.asarray(v).reshape(-1)[0]) for v in col)
     return sorted(seeds)
 
@@ -135,6 +159,11 @@ def open_dataset(repo_id: str, root: str | Path | None = None, **kwargs):
     """A LeRobotDataset of this schema with depth in metres (LeRobot's default unit is millimetres)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    if root is not None:
+        from conversion.staging import recover_if_idle
+
+        for line in recover_if_idle(Path(root), repo_id):  # a recorder killed mid-commit, or with staged episodes
+            print(f"recovered {root}: {line}", file=sys.stderr)
     if root is not None and (Path(root) / "meta" / "info.json").is_file():
         problems = dataset_problems(Path(root))
         if problems:

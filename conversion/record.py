@@ -3,16 +3,18 @@
     python -m conversion.record --repo-id local/open_drawer --root data/open_drawer --episodes 10 \\
         --condition open_drawer --drawer random --seed 0 [--frames keyframes --every 10]
 
-Only successful demos are saved; failed attempts are counted and reported. Each episode is simulated in memory
-and then written in one short step (create/resume, add_frame, save_episode, finalize), so an interrupt or a kill
-while an episode is being simulated never touches the dataset: every finished episode stays loadable, and
-`--resume` continues from the next seed. SIGINT during the short write is deferred until the write is done.
+Only successful demos are saved; failed attempts are counted and reported. Each episode is simulated in memory,
+staged as its own small dataset and committed into --root with LeRobot's packing at the end of the run
+(conversion/staging.py): a kill at any instant loses no finished episode, and `--resume` continues from the next
+seed after checking the dataset's files. SIGINT is deferred while an episode is written, then commits and exits.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import shutil
 import signal
 import sys
 import time
@@ -23,14 +25,16 @@ import numpy as np
 from tqdm import tqdm
 
 from conversion.reader import (
-    METADATA_FILE, SCHEMA_NAME, SCHEMA_VERSION, SchemaError, check_schema, dataset_problems, recorded_seeds,
+    METADATA_FILE, SCHEMA_NAME, SCHEMA_VERSION, SchemaError, check_schema, dataset_metadata, dataset_problems,
+    frame_selection,
+    recorded_seeds,
 )
+from conversion.staging import LockedError, commit_staged, fault_point, recover, root_lock, staging_dir
 from lerobot_peract3d import schema
 from lerobot_peract3d.keyframes import next_keyframe_index
 
 MAX_ATTEMPTS_PER_EPISODE = 5
 FRAME_MODES = ("all", "keyframes")
-EPISODE_LABELS = ("episode.seed", "episode.condition", "episode.drawer")  # condition/drawer as schema indices
 
 
 class RecordError(ValueError):
@@ -84,25 +88,38 @@ def check_args(args: argparse.Namespace) -> None:
     if root.exists() and not root.is_dir():
         raise RecordError(f"--root {root} is a file, not a dataset folder")
     if args.resume:
-        if not (root / "meta" / "info.json").is_file():
+        if not (root / "meta" / "info.json").is_file() and not staging_dir(root).is_dir():
             raise RecordError(f"--resume: no LeRobot dataset at {root} (meta/info.json is missing)")
-        try:
-            check_schema(root)
-        except SchemaError as e:
-            raise RecordError(f"--resume: {e}") from e
-        problems = dataset_problems(root)
-        if problems:
-            raise RecordError(
-                f"--resume: {root} is inconsistent, so nothing was written:\n  - " + "\n  - ".join(problems)
-                + "\nIts files disagree after an interrupted write or a deleted file. Record into a new --root, or "
-                "restore the listed files; LeRobot's tools cannot open it either until then.")
-        kept = frame_selection(root)
-        if kept != (args.frames, args.every if args.frames == "keyframes" else None):
-            raise RecordError(f"--resume: {root} keeps frames {kept}; pass --frames {kept[0]}"
-                              + (f" --every {kept[1]}" if kept[1] else ""))
     elif root.exists():
         raise RecordError(f"--root {root} already exists; pass --resume to append to it (nothing was overwritten)")
-    check_writable(root if args.resume else _existing_parent(root))
+    elif staging_dir(root).is_dir():
+        raise RecordError(f"an interrupted run left finished episodes in {staging_dir(root)}: pass --resume to keep "
+                          f"them, or delete that folder to start over")
+    check_writable(_existing_parent(root.parent))
+
+
+def _check_resumable(args: argparse.Namespace) -> None:
+    """--resume's checks, after recovery: the dataset is ours, kept the same frames, and its files agree."""
+    root: Path = args.root
+    if not (root / "meta" / "info.json").is_file():
+        raise RecordError(f"--resume: no LeRobot dataset at {root} (meta/info.json is missing)")
+    try:
+        check_schema(root)
+    except SchemaError as e:
+        raise RecordError(f"--resume: {e}") from e
+    if dataset_metadata(root).get("version") != SCHEMA_VERSION:
+        raise RecordError(f"--resume: {root} was recorded with schema v{dataset_metadata(root).get('version')} "
+                          f"(readable, but new episodes are v{SCHEMA_VERSION}); record into a new --root")
+    problems = dataset_problems(root)
+    if problems:
+        raise RecordError(
+            f"--resume: {root} is inconsistent, so nothing was written:\n  - " + "\n  - ".join(problems)
+            + "\nIts files disagree after an interrupted write or a deleted file. Record into a new --root, or "
+            "restore the listed files; LeRobot's tools cannot open it either until then.")
+    kept = frame_selection(root)
+    if kept != (args.frames, args.every if args.frames == "keyframes" else None):
+        raise RecordError(f"--resume: {root} keeps frames {kept}; pass --frames {kept[0]}"
+                          + (f" --every {kept[1]}" if kept[1] else ""))
 
 
 def _existing_parent(path: Path) -> Path:
@@ -121,40 +138,6 @@ def check_writable(folder: Path) -> None:
             pass
     except OSError as e:
         raise RecordError(f"cannot write in {folder} ({e.strerror}): choose another --root") from None
-
-
-@contextmanager
-def root_lock(root: Path):
-    """An exclusive lock on the dataset root for the whole run (a lock file beside it, since a new root does not
-    exist yet): a second recorder on the same root stops at once instead of corrupting the first one's files."""
-    import fcntl
-
-    lock_path = root.absolute().parent / f".{root.name}.lock"
-    lock_path.parent.mkdir(parents=True, exist_ok=True)
-    with open(lock_path, "a+") as f:
-        try:
-            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            raise RecordError(f"another recorder is writing {root} (it holds {lock_path}); wait for it to finish")
-        try:
-            yield
-        finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
-
-
-def dataset_features(use_videos: bool) -> dict:
-    """The schema's features plus the per-frame episode labels (condition, drawer, seed)."""
-    feats = schema.dataset_features(use_videos)
-    for key in EPISODE_LABELS:
-        feats[key] = {"dtype": "int64", "shape": (1,), "names": None}
-    return feats
-
-
-
-def frame_selection(root: Path) -> tuple[str, int | None]:
-    """(frames mode, every) a dataset was recorded with (datasets from before the option kept all frames)."""
-    meta = json.loads((root / METADATA_FILE).read_text())
-    return meta.get("frames", "all"), meta.get("every")
 
 
 def kept_frames(demo, frames: str, every: int) -> list[int]:
@@ -189,14 +172,16 @@ def demo_frames(demo, keep: list[int] | None = None) -> list[dict]:
     is_kf = np.zeros(demo.num_frames, np.int64)
     is_kf[demo.keyframes] = 1
     nxt = next_keyframe_index(demo.num_frames, demo.keyframes)
-    labels = {"episode.seed": demo.episode.seed, "episode.condition": schema.CONDITIONS.index(demo.episode.condition),
-              "episode.drawer": schema.DRAWERS.index(demo.episode.drawer)}
+    labels = {schema.EPISODE_SEED_KEY: demo.episode.seed,
+              schema.EPISODE_CONDITION_KEY: schema.CONDITIONS.index(demo.episode.condition),
+              schema.EPISODE_DRAWER_KEY: schema.DRAWERS.index(demo.episode.drawer)}
     rows = []
     for t in keep:
         row = {schema.STATE_KEY: demo.states[t], schema.ACTION_KEY: actions[t],
                schema.IS_KEYFRAME_KEY: np.array([is_kf[t]], np.int64),
                schema.NEXT_KEYFRAME_KEY: np.array([row_of[nxt[t]]], np.int64),
                schema.CONTROLLER_KEY: demo.commands[t].astype(np.float32),
+               schema.SIM_TIME_KEY: np.array([t / schema.FPS], np.float32),
                "task": schema.instruction(demo.episode.drawer)}
         for key, value in labels.items():
             row[key] = np.array([value], np.int64)
@@ -226,29 +211,40 @@ def sigint_deferred():
             raise KeyboardInterrupt
 
 
-def write_episode(args: argparse.Namespace, demo, first: bool) -> int:
-    """Write one demo as an episode; returns the number of rows stored. Call it with SIGINT deferred."""
+def write_episode(args: argparse.Namespace, demo, index: int) -> int:
+    """Write one demo as a one-episode dataset in the staging folder and commit it there by rename; returns
+    the rows stored. A kill leaves either nothing or a `tmp-*` folder that the next run discards."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     rows = demo_frames(demo, kept_frames(demo, args.frames, args.every))
-    if first:
-        ds = LeRobotDataset.create(args.repo_id, fps=schema.FPS, features=dataset_features(args.video),
-                                   root=args.root, robot_type="panda", use_videos=args.video,
-                                   image_writer_threads=4)
-        write_metadata(args.root, args.video, args.frames, args.every)
-    else:
-        ds = LeRobotDataset.resume(args.repo_id, root=args.root, image_writer_threads=4)
+    stage = staging_dir(args.root)
+    work, done = stage / f"tmp-{index:06d}", stage / f"episode-{index:06d}"
+    shutil.rmtree(work, ignore_errors=True)
+    stage.mkdir(parents=True, exist_ok=True)
+    ds = LeRobotDataset.create(args.repo_id, fps=schema.FPS, features=schema.dataset_features(args.video, args.frames, args.every),
+                               root=work, robot_type="panda", use_videos=args.video, image_writer_threads=4)
     for row in rows:
         ds.add_frame(row)
     ds.save_episode()
     ds.finalize()
+    write_metadata(work, args.video, args.frames, args.every)
+    fault_point("episode_written")
+    os.replace(work, done)
+    fault_point("episode_staged")
     return len(rows)
 
 
 def record(args: argparse.Namespace) -> dict:
     check_args(args)
-    with root_lock(args.root):
-        return _record(args)
+    try:
+        with root_lock(args.root):
+            for line in recover(args.root, args.repo_id):
+                print(f"recovered {args.root}: {line}", file=sys.stderr)
+            if args.resume:
+                _check_resumable(args)
+            return _record(args)
+    except LockedError as e:  # raised only when taking the lock, before anything is touched
+        raise RecordError(str(e)) from None
 
 
 def _record(args: argparse.Namespace) -> dict:
@@ -258,7 +254,6 @@ def _record(args: argparse.Namespace) -> dict:
     start = time.perf_counter()
     done_seeds = recorded_seeds(args.root) if args.resume else []
     seed = max([args.seed - 1, *done_seeds]) + 1
-    first = not args.resume
     world = CabinetWorld(draw_episode(seed, args.condition, args.drawer))
     recorded = attempts = failed = frames = 0
     bar = tqdm(total=args.episodes, desc="episodes", unit="ep")
@@ -274,16 +269,20 @@ def _record(args: argparse.Namespace) -> dict:
                 bar.set_postfix(failed=failed)
                 continue
             with sigint_deferred():  # an episode is written whole, and counted, before a SIGINT lands
-                frames += write_episode(args, demo, first)
-                first = False
+                frames += write_episode(args, demo, recorded)
                 recorded += 1
             bar.update(1)
     except KeyboardInterrupt:
+        bar.close()
+        with sigint_deferred():
+            commit_staged(args.root, args.repo_id)
         print(f"\ninterrupted: {recorded} finished episodes are saved; continue with --resume", file=sys.stderr)
         raise
     finally:
         bar.close()
         world.close()
+    with sigint_deferred():
+        commit_staged(args.root, args.repo_id)
     seconds = time.perf_counter() - start
     summary = {"episodes": recorded, "attempts": attempts, "failed": failed, "frames": frames,
                "seconds": round(seconds, 1), "root": str(args.root)}
@@ -295,10 +294,13 @@ def _record(args: argparse.Namespace) -> dict:
 
 
 def push(repo_id: str, root: Path, private: bool = False) -> None:
-    """Push with LeRobot's own push_to_hub (needs network and a token)."""
+    """Push with LeRobot's own push_to_hub (needs network and a token), with our tags, schema and citation on
+    its dataset card."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    LeRobotDataset(repo_id, root=root).push_to_hub(private=private)
+    from lerobot_peract3d.cards import dataset_card_kwargs
+
+    LeRobotDataset(repo_id, root=root).push_to_hub(private=private, **dataset_card_kwargs())
 
 
 def main(argv=None) -> int:

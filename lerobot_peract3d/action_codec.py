@@ -42,7 +42,7 @@ def normalize_quaternion(q: np.ndarray) -> np.ndarray:
 class ActionCodec:
     """Encodes keyframe actions to classification targets and decodes argmax predictions to actions."""
 
-    def __init__(self, bounds=schema.WORKSPACE_BOUNDS, grid: int = 100, resolution_deg: float = 5.0):
+    def __init__(self, bounds, grid: int, resolution_deg: float):
         if abs(360.0 / resolution_deg - round(360.0 / resolution_deg)) > 1e-6:
             raise ValueError(f"rotation resolution {resolution_deg} deg must divide 360")
         self.bounds = tuple(float(x) for x in bounds)
@@ -50,7 +50,8 @@ class ActionCodec:
         self.resolution_deg = float(resolution_deg)
         self.num_rotation_bins = int(round(360.0 / resolution_deg))
 
-    def _lo_res(self, device) -> tuple[Tensor, Tensor]:
+    def grid_origin_and_voxel(self, device) -> tuple[Tensor, Tensor]:
+        """(3,) the grid's lower corner and (3,) a voxel's edge per axis, metres, float64."""
         lo = torch.tensor(self.bounds[:3], dtype=torch.float64, device=device)
         hi = torch.tensor(self.bounds[3:], dtype=torch.float64, device=device)
         return lo, (hi - lo) / self.grid
@@ -79,7 +80,7 @@ class ActionCodec:
         """action (B, 9) -> ActionTargets on the action's device."""
         self.check(action)
         dev = action.device
-        lo, res = self._lo_res(dev)
+        lo, res = self.grid_origin_and_voxel(dev)
         voxel = torch.floor((action[:, :3].double() - lo) / res).long().clamp_(0, self.grid - 1)  # (B, 3)
         flat = (voxel[:, 0] * self.grid + voxel[:, 1]) * self.grid + voxel[:, 2]
         quat = normalize_quaternion(action[:, 3:7].detach().double().cpu().numpy())
@@ -95,7 +96,7 @@ class ActionCodec:
 
     def voxel_centre(self, voxel: Tensor) -> Tensor:
         """(B, 3) voxel indices -> (B, 3) world centres (float32)."""
-        lo, res = self._lo_res(voxel.device)
+        lo, res = self.grid_origin_and_voxel(voxel.device)
         return (lo + (voxel.double() + 0.5) * res).float()
 
     def bins_to_quaternion(self, bins: Tensor) -> Tensor:

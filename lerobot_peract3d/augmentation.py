@@ -19,13 +19,19 @@ from lerobot_peract3d.geometry import quat_multiply, yaw_matrix, yaw_quaternion
 
 @dataclass
 class AugmentationParams:
-    translation_m: float = 0.125
-    yaw_deg: float = 45.0
-    yaw_step_deg: float = 5.0
-    max_tries: int = 10
+    """The ranges. Their defaults live in one place, PerAct3DConfig: build this with `from_policy_config`."""
+
+    translation_m: float
+    yaw_deg: float
+    yaw_step_deg: float
+    max_tries: int
+
+    @classmethod
+    def from_policy_config(cls, config) -> "AugmentationParams":
+        return cls(config.aug_translation_m, config.aug_yaw_deg, config.aug_yaw_step_deg, config.aug_max_tries)
 
 
-def se3_augment(points: Tensor, action: Tensor, bounds, params: AugmentationParams = AugmentationParams(),
+def se3_augment(points: Tensor, action: Tensor, bounds, params: AugmentationParams,
                 generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
     """points (B, N, 3), action (B, 9) -> augmented copies (the inputs are not modified)."""
     b, dev, tries = points.shape[0], points.device, max(1, params.max_tries)

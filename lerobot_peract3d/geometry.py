@@ -15,13 +15,22 @@ from torch import Tensor
 from lerobot_peract3d import schema
 
 
-def _as_matrix(x: Tensor, n: int, name: str) -> Tensor:
-    """(B, n*n) or (B, n, n) -> (B, n, n); names the argument in the error."""
-    if x.dim() == 2 and x.shape[-1] == n * n:
-        return x.reshape(x.shape[0], n, n)
-    if x.dim() == 3 and x.shape[-2:] == (n, n):
-        return x
-    raise ValueError(f"{name} must be (B, {n * n}) or (B, {n}, {n}); got shape {tuple(x.shape)}")
+def as_matrices(x, n: int, name: str, batch_size: int | None = None) -> Tensor:
+    """(B, n*n), (B, n, n), (n*n,) or (n, n) -> (B, n, n) float32, naming the argument in the error. A single
+    matrix is shared by a batch of `batch_size`; other counts must equal it."""
+    x = torch.as_tensor(x, dtype=torch.float32)
+    if x.dim() in (1, 2) and x.shape[-1] == n * n:
+        x = x.reshape(-1, n, n)
+    elif x.dim() in (2, 3) and x.shape[-2:] == (n, n):
+        x = x.reshape(-1, n, n)
+    else:
+        raise ValueError(f"{name} must be ({n * n},) or ({n}, {n}) per sample; got shape {tuple(x.shape)}")
+    if batch_size is not None:
+        if x.shape[0] == 1 and batch_size > 1:
+            x = x.expand(batch_size, n, n)
+        if x.shape[0] != batch_size:
+            raise ValueError(f"{name} has {x.shape[0]} matrices for a batch of {batch_size}")
+    return x
 
 
 def depth_to_world_points(depth: Tensor, intrinsics: Tensor, cam_to_world: Tensor) -> Tensor:
@@ -34,8 +43,8 @@ def depth_to_world_points(depth: Tensor, intrinsics: Tensor, cam_to_world: Tenso
     if depth.dim() != 4 or depth.shape[1] != 1:
         raise ValueError(f"depth must be (B, 1, H, W); got shape {tuple(depth.shape)}")
     b, _, h, w = depth.shape
-    k = _as_matrix(intrinsics, 3, "intrinsics").to(depth.dtype)  # (B, 3, 3)
-    t = _as_matrix(cam_to_world, 4, "cam_to_world").to(depth.dtype)  # (B, 4, 4)
+    k = as_matrices(intrinsics, 3, "intrinsics", b).to(depth.device, depth.dtype)  # (B, 3, 3)
+    t = as_matrices(cam_to_world, 4, "cam_to_world", b).to(depth.device, depth.dtype)  # (B, 4, 4)
     v, u = torch.meshgrid(torch.arange(h, device=depth.device, dtype=depth.dtype),
                           torch.arange(w, device=depth.device, dtype=depth.dtype), indexing="ij")  # (H, W)
     pix = torch.stack([u, v, torch.ones_like(u)], -1).reshape(1, h * w, 3)  # (1, HW, 3) homogeneous pixels

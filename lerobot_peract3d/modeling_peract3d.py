@@ -2,17 +2,11 @@
 losses plus the paper's (masked) occupancy/RGB reconstruction.
 
 Data path inside the policy, all on the batch's device and batched over samples and cameras:
-  batch --_observation--> world points + colours (geometry) --(train: se3_augment)--> voxelizer
+  batch --observation.batch_to_points--> world points + colours (geometry) --(train: se3_augment)--> voxelizer
   --(train, "masked": random_patch_mask)--> network --> losses (forward) | argmax -> ActionCodec.decode (select_action)
 
-Batch contract (after LeRobot's processors), for every cam in config.cameras:
-  schema.rgb_key(cam)         float (B, 3, H, W) in [0, 1] (uint8 is divided by 255)
-  schema.depth_key(cam)       float (B, 1, H, W) metres, or (B, H, W, 1) as the eval env sends it
-  schema.intrinsics_key(cam)  (B, 9) or (B, 3, 3); schema.extrinsics_key(cam) (B, 16) or (B, 4, 4) cam-to-world, OpenCV
-  schema.STATE_KEY            (B, 11), layout schema.STATE_SLICES
-  "task"                      list[str] (a single str is accepted)
-  schema.ACTION_KEY           (B, 9) next keyframe, training only
-Unbatched single frames ((3, H, W), (9,), (11,), ...) get a batch dimension of 1.
+The batch contract (keys, shapes, units) is observation.py's: `batch_to_points` reads every observation;
+training batches also carry schema.ACTION_KEY (B, 9), the next keyframe.
 """
 
 from __future__ import annotations
@@ -20,7 +14,6 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 from torch import Tensor
 
@@ -30,22 +23,13 @@ from lerobot_peract3d import schema
 from lerobot_peract3d.action_codec import ActionCodec
 from lerobot_peract3d.augmentation import AugmentationParams, se3_augment
 from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
-from lerobot_peract3d.geometry import check_calibration, depth_to_world_points, valid_depth_mask
 from lerobot_peract3d.losses import action_losses, occupancy_loss, rgb_loss, translation_loss
 from lerobot_peract3d.masking import random_patch_mask
 from lerobot_peract3d.network import NetworkConfig, PerAct3DNetwork
+from lerobot_peract3d.observation import batch_to_points
 from lerobot_peract3d.voxelizer import (
     NUM_FEATURES, Voxelizer, VoxelBatch, patch_major_to_ijk, raster_to_patch_major,
 )
-
-FINGER_SCALE = 25.0  # robosuite Panda finger qpos spans ~[0, 0.04] m: scaled to ~[0, 1]
-MILLIMETRE_HINT = 20.0  # a typical depth above this many "metres" is millimetres
-
-
-def _depth_error(key: str) -> ValueError:
-    return ValueError(f"{key} looks like millimetres (values > {MILLIMETRE_HINT}); peract3d needs metres: "
-                      f"pass --dataset.depth_output_unit=m (LeRobotDataset(..., depth_output_unit='m'))")
-
 
 @dataclass
 class Reconstruction:
@@ -68,16 +52,10 @@ class PerAct3DPolicy(PreTrainedPolicy):
         super().__init__(config)
         if config.input_features:
             config.validate_features()
-        if dataset_stats:
-            for cam in config.cameras:
-                stats = dataset_stats.get(schema.depth_key(cam))
-                if stats is not None and "mean" in stats and float(np.asarray(stats["mean"]).mean()) > MILLIMETRE_HINT:
-                    raise _depth_error(schema.depth_key(cam))
         self.voxelizer = Voxelizer(config.scene_bounds, config.voxel_size, config.patch_size)
         self.codec = ActionCodec(config.scene_bounds, config.voxel_size, config.rotation_resolution_deg)
         self.model = PerAct3DNetwork(NetworkConfig.from_policy_config(config, self.codec.num_rotation_bins))
-        self.aug_params = AugmentationParams(config.aug_translation_m, config.aug_yaw_deg,
-                                             config.aug_yaw_step_deg, config.aug_max_tries)
+        self.aug_params = AugmentationParams.from_policy_config(config)
 
     # ---------------------------------------------------------------- LeRobot API
     @classmethod
@@ -108,6 +86,15 @@ class PerAct3DPolicy(PreTrainedPolicy):
                              f"{missing[:5]}, {len(unexpected)} unexpected {unexpected[:5]}; the config's sizes "
                              f"(e.g. self_attn_layers, decoder) must be those the checkpoint was trained with")
         return model
+
+    def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None):
+        """LeRobot's card plus the paper, this config's Table I row and the lerobot-eval command."""
+        from lerobot_peract3d.cards import model_card_section
+
+        card = super().generate_model_card(dataset_repo_id, model_type, license,
+                                           list(tags or []) + ["peract3d", "voxel", "rgbd"], cfg, dataset_meta)
+        card.text = card.text + model_card_section(self.config, getattr(self.config, "repo_id", None))
+        return card
 
     def get_optim_params(self) -> dict:
         return self.parameters()
@@ -230,126 +217,5 @@ class PerAct3DPolicy(PreTrainedPolicy):
         return self.codec.decode(ijk, out.rotation.argmax(-1), out.gripper.argmax(-1), out.collision.argmax(-1))
 
     def _observation(self, batch: dict) -> tuple[Tensor, Tensor, Tensor, Tensor, list[str]]:
-        """batch -> points (B, N, 3), colours (B, N, 3) in [-1, 1], valid (B, N), proprio (B, 4), tasks.
-        N = cameras x H x W; every camera is back-projected in one batched call."""
-        cfg = self.config
-        for key in cfg.required_input_keys():
-            if key not in batch:
-                raise KeyError(f"batch is missing {key!r} (peract3d reads {cfg.required_input_keys()})")
-        dev = next(self.parameters()).device
-        rgbs, depths, ks, ts = [], [], [], []
-        for cam in cfg.cameras:
-            rgb = _image(batch[schema.rgb_key(cam)], 3, schema.rgb_key(cam)).to(dev)  # (B, 3, H, W)
-            if rgb.dtype == torch.uint8:
-                rgb = rgb.float() / 255.0
-            depth = _image(batch[schema.depth_key(cam)], 1, schema.depth_key(cam)).to(dev, torch.float32)
-            if rgb.shape[0] != depth.shape[0] or rgb.shape[-2:] != depth.shape[-2:]:
-                raise ValueError(f"{schema.rgb_key(cam)} has shape {tuple(rgb.shape)} but {schema.depth_key(cam)} "
-                                 f"has {tuple(depth.shape)}: image and depth must be the same size")
-            b = rgb.shape[0]
-            if b == 0:
-                raise ValueError(f"{schema.rgb_key(cam)} holds an empty batch (batch size 0)")
-            if not torch.isfinite(rgb).all():
-                raise ValueError(f"{schema.rgb_key(cam)} holds non-finite values (NaN or inf)")
-            ks.append(_calibration(batch[schema.intrinsics_key(cam)], 3, b, schema.intrinsics_key(cam)).to(dev))
-            ts.append(_calibration(batch[schema.extrinsics_key(cam)], 4, b, schema.extrinsics_key(cam)).to(dev))
-            check_calibration(ks[-1], ts[-1], rgb.shape[-2], rgb.shape[-1], schema.intrinsics_key(cam),
-                              schema.extrinsics_key(cam))
-            rgbs.append(rgb.float())
-            depths.append(depth)
-        _check_metres(depths, [schema.depth_key(cam) for cam in cfg.cameras])
-        b = rgbs[0].shape[0]
-        shapes = {tuple(r.shape) for r in rgbs}
-        if len(shapes) != 1:
-            raise ValueError(f"all cameras must share one image size and batch size; got {sorted(shapes)}")
-        c, (h, w) = len(cfg.cameras), rgbs[0].shape[-2:]
-        depth = torch.stack(depths, 1).reshape(b * c, 1, h, w)  # (B*C, 1, H, W)
-        points = depth_to_world_points(depth, torch.stack(ks, 1).flatten(0, 1), torch.stack(ts, 1).flatten(0, 1))
-        points = points.reshape(b, c * h * w, 3)  # (B, C*H*W, 3)
-        valid = valid_depth_mask(depth, cfg.max_depth_m).reshape(b, c * h * w)
-        lo = torch.tensor(cfg.scene_bounds[:3], device=dev)
-        hi = torch.tensor(cfg.scene_bounds[3:], device=dev)
-        usable = valid & ((points >= lo) & (points < hi)).all(-1)  # (B, C*H*W)
-        empty = (~usable.any(-1)).nonzero().flatten()
-        if empty.numel():
-            i = int(empty[0])
-            per_cam = usable[i].reshape(c, h * w).sum(-1).tolist()
-            per_cam_valid = valid[i].reshape(c, h * w).sum(-1).tolist()
-            raise ValueError(
-                f"sample {i} has no valid depth point inside the workspace {tuple(cfg.scene_bounds)}: per camera, "
-                + ", ".join(f"{schema.depth_key(cam)}: {nv} valid pixels, {nu} in the workspace"
-                            for cam, nv, nu in zip(cfg.cameras, per_cam_valid, per_cam))
-                + " (depth all zero, negative or NaN, or extrinsics that put the cameras elsewhere)")
-        colors = torch.stack(rgbs, 1).permute(0, 1, 3, 4, 2).reshape(b, c * h * w, 3) * 2.0 - 1.0  # [-1, 1]
-
-        state = batch[schema.STATE_KEY].to(dev, torch.float32)
-        if state.dim() == 1:
-            state = state[None]
-        if state.shape != (b, schema.STATE_DIM):
-            raise ValueError(f"{schema.STATE_KEY} must be (B={b}, {schema.STATE_DIM}); got {tuple(state.shape)}")
-        if not torch.isfinite(state).all():
-            raise ValueError(f"{schema.STATE_KEY} holds non-finite values (NaN or inf)")
-        sl = schema.STATE_SLICES
-        proprio = torch.cat([state[:, sl["gripper_open"]], state[:, sl["fingers"]] * FINGER_SCALE,
-                             state[:, sl["time"]]], -1)  # (B, 4) PerAct's proprio
-
-        if "task" not in batch:
-            raise KeyError("batch has no 'task' (the language instruction, list[str]); LeRobot datasets and envs "
-                           "provide it: check the dataset's tasks or the env's task_description")
-        tasks = batch["task"]
-        if tasks is None or (not isinstance(tasks, str) and any(not isinstance(t, str) for t in tasks)):
-            raise ValueError(f"'task' must be an instruction string or a list of them; got {tasks!r}")
-        tasks = [tasks] if isinstance(tasks, str) else list(tasks)
-        if len(tasks) == 1 and b > 1:
-            tasks = tasks * b
-        if len(tasks) != b:
-            raise ValueError(f"'task' has {len(tasks)} instructions for a batch of {b}")
-        return points, colors, valid, proprio, tasks
-
-
-def _image(x: Tensor, channels: int, key: str) -> Tensor:
-    """Any of (B, C, H, W), (B, H, W, C), (C, H, W), (H, W, C), and (H, W) for depth -> (B, C, H, W).
-    The layout is read from where the size-`channels` dim is."""
-    if not isinstance(x, Tensor):
-        x = torch.as_tensor(np.asarray(x))
-    if x.dim() == 2 and channels == 1:
-        x = x[None, None]
-    if x.dim() == 3:
-        x = x[None]
-    if x.dim() != 4:
-        raise ValueError(f"{key} must be (B, {channels}, H, W); got shape {tuple(x.shape)}")
-    if x.shape[1] == channels:
-        return x
-    if x.shape[-1] == channels:
-        return x.permute(0, 3, 1, 2)
-    raise ValueError(f"{key} must have {channels} channel(s) as (B, {channels}, H, W) or (B, H, W, {channels}); "
-                     f"got shape {tuple(x.shape)}")
-
-
-def _calibration(x: Tensor, n: int, batch_size: int, key: str) -> Tensor:
-    """(B, n*n), (B, n, n), (n*n,), (n, n) -> (B, n, n) float32; a single matrix is shared by the batch."""
-    x = torch.as_tensor(x, dtype=torch.float32)
-    if x.dim() >= 1 and x.shape[-1] == n * n:
-        x = x.reshape(-1, n, n)
-    elif x.dim() >= 2 and x.shape[-2:] == (n, n):
-        x = x.reshape(-1, n, n)
-    else:
-        raise ValueError(f"{key} must be ({n * n},) or ({n}, {n}) per sample; got shape {tuple(x.shape)}")
-    if x.shape[0] == 1 and batch_size > 1:
-        x = x.expand(batch_size, n, n)
-    if x.shape[0] != batch_size:
-        raise ValueError(f"{key} has {x.shape[0]} matrices for a batch of {batch_size}")
-    return x
-
-
-def _check_metres(depths: list[Tensor], keys: list[str]) -> None:
-    """Millimetre depth would silently voxelize to nothing (all beyond max depth): refuse it loudly.
-
-    The unit is a property of the whole dataset (LeRobot converts every depth key alike), so all cameras are
-    judged together: one camera alone can legitimately read hundreds of metres, the far plane, when it sees
-    only sky (a wrist camera turned upward), which a per-camera test would mistake for millimetres.
-    """
-    sample = torch.cat([d[..., ::8, ::8].reshape(-1) for d in depths])
-    sample = sample[torch.isfinite(sample) & (sample > 0)]
-    if sample.numel() and float(sample.median()) > MILLIMETRE_HINT:
-        raise _depth_error(", ".join(keys))
+        obs = batch_to_points(batch, self.config, next(self.parameters()).device)
+        return obs.points, obs.colors, obs.valid, obs.proprio, obs.tasks

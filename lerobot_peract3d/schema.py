@@ -59,6 +59,20 @@ ACTION_KEY = "action"
 IS_KEYFRAME_KEY = "keyframe.is_keyframe"
 NEXT_KEYFRAME_KEY = "keyframe.next_index"
 CONTROLLER_KEY = "controller.command"
+SIM_TIME_KEY = "sim.time_s"  # seconds since the episode began, in simulation (timestamps count stored rows)
+# per-frame episode labels: the seed the world drew the episode from, the condition and drawer as indices into
+# CONDITIONS and DRAWERS
+EPISODE_SEED_KEY = "episode.seed"
+EPISODE_CONDITION_KEY = "episode.condition"
+EPISODE_DRAWER_KEY = "episode.drawer"
+EPISODE_LABEL_KEYS = (EPISODE_SEED_KEY, EPISODE_CONDITION_KEY, EPISODE_DRAWER_KEY)
+
+# Our own metadata file in a dataset: the schema's name and version, workspace bounds, names, frame selection
+METADATA_FILE = "meta/peract3d.json"
+SCHEMA_NAME = "peract3d-drawer"
+SCHEMA_VERSION = 2  # 2 added SIM_TIME_KEY and the features' info (calibration convention, schema, frame selection)
+READABLE_SCHEMA_VERSIONS = (1, 2)
+FEATURES_SINCE = {SIM_TIME_KEY: 2}  # features a dataset of an older version lacks
 
 # observation.state layout (11 floats)
 STATE_NAMES: tuple[str, ...] = (
@@ -80,7 +94,7 @@ CONTROLLER_NAMES: tuple[str, ...] = ("dx", "dy", "dz", "dax", "day", "daz", "gri
 # Eval episodes use seeds from here on; the recorder refuses them, so eval and training episodes never coincide.
 EVAL_SEED_OFFSET = 100_000
 
-# Episodes the policy is run for at most, in keyframes (an expert demo has 5).
+# Episodes the policy is run for at most, in keyframes (an expert demo has about 6).
 MAX_KEYFRAMES = 10
 
 
@@ -95,8 +109,16 @@ def env_obs_key(feature_key: str) -> str:
     return feature_key[len(prefix):]
 
 
-def dataset_features(use_videos: bool = False) -> dict[str, dict]:
-    """LeRobotDataset v3 feature spec for recorded demos (shapes as LeRobot expects: images HWC)."""
+INTRINSICS_CONVENTION = "row-major 3x3 pinhole K; pixel (u, v) = (column, row), no +0.5 offset"
+EXTRINSICS_CONVENTION = "camera-to-world, OpenCV camera axes (x right, y down, z forward), row-major 4x4, metres"
+
+
+def dataset_features(use_videos: bool = False, frames: str = "all", every: int | None = None) -> dict[str, dict]:
+    """LeRobotDataset v3 feature spec for recorded demos (shapes as LeRobot expects: images HWC).
+
+    The calibration convention, our schema's name and the frame selection ride in the features' `info`, which
+    LeRobot's own tools (lerobot-edit-dataset, aggregate) carry over into the datasets they write."""
+    marker = {"schema": SCHEMA_NAME, "schema_version": SCHEMA_VERSION}
     rgb_dtype = "video" if use_videos else "image"
     feats: dict[str, dict] = {}
     for cam in CAMERAS:
@@ -105,11 +127,19 @@ def dataset_features(use_videos: bool = False) -> dict[str, dict]:
         # depth as lossless float32 images (metres): exact, and cheaper to decode than 12-bit HEVC
         feats[depth_key(cam)] = {"dtype": "image", "shape": (IMAGE_HEIGHT, IMAGE_WIDTH, 1),
                                  "names": ["height", "width", "channels"], "info": {"is_depth_map": True}}
-        feats[intrinsics_key(cam)] = {"dtype": "float32", "shape": (9,), "names": [f"K{i}{j}" for i in range(3) for j in range(3)]}
-        feats[extrinsics_key(cam)] = {"dtype": "float32", "shape": (16,), "names": [f"T{i}{j}" for i in range(4) for j in range(4)]}
+        feats[intrinsics_key(cam)] = {"dtype": "float32", "shape": (9,), "names": [f"K{i}{j}" for i in range(3) for j in range(3)],
+                                      "info": {"convention": INTRINSICS_CONVENTION, **marker}}
+        feats[extrinsics_key(cam)] = {"dtype": "float32", "shape": (16,), "names": [f"T{i}{j}" for i in range(4) for j in range(4)],
+                                      "info": {"convention": EXTRINSICS_CONVENTION, **marker}}
     feats[STATE_KEY] = {"dtype": "float32", "shape": (STATE_DIM,), "names": list(STATE_NAMES)}
     feats[ACTION_KEY] = {"dtype": "float32", "shape": (ACTION_DIM,), "names": list(ACTION_NAMES)}
-    feats[IS_KEYFRAME_KEY] = {"dtype": "int64", "shape": (1,), "names": None}
+    feats[IS_KEYFRAME_KEY] = {"dtype": "int64", "shape": (1,), "names": None,
+                              "info": {"frames": frames, "every": every if frames == "keyframes" else None}}
+    feats[SIM_TIME_KEY] = {"dtype": "float32", "shape": (1,), "names": None,
+                           "info": {"unit": "s", "meaning": "simulation time of the frame (frame index / fps); "
+                                    "timestamps count stored rows, which --frames keyframes thins"}}
     feats[NEXT_KEYFRAME_KEY] = {"dtype": "int64", "shape": (1,), "names": None}
     feats[CONTROLLER_KEY] = {"dtype": "float32", "shape": (len(CONTROLLER_NAMES),), "names": list(CONTROLLER_NAMES)}
+    for key in EPISODE_LABEL_KEYS:
+        feats[key] = {"dtype": "int64", "shape": (1,), "names": None}
     return feats

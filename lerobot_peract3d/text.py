@@ -31,7 +31,7 @@ def tokenize(texts: list[str], vocab_size: int = 4096, max_len: int = 16) -> tup
 class TextEncoder(nn.Module):
     """list[str] -> token embeddings (B, L, dim) and their mask (B, L)."""
 
-    def __init__(self, dim: int, vocab_size: int = 4096, max_len: int = 16):
+    def __init__(self, dim: int, vocab_size: int, max_len: int):
         super().__init__()
         self.vocab_size, self.max_len = vocab_size, max_len
         self.embed = nn.Embedding(vocab_size, dim)

@@ -19,7 +19,6 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from lerobot_peract3d import schema
 
 NUM_FEATURES = 10  # mean xyz (3), mean rgb (3), occupancy (1), normalized index coords (3)
 
@@ -110,7 +109,7 @@ class Voxelizer:
     points go to one extra dump row, so no point is ever gathered or compacted.
     """
 
-    def __init__(self, bounds=schema.WORKSPACE_BOUNDS, grid: int = 100, patch: int = 5):
+    def __init__(self, bounds, grid: int, patch: int):
         if grid % patch:
             raise ValueError(f"grid size {grid} must be a multiple of patch size {patch}")
         if len(bounds) != 6 or any(bounds[i + 3] <= bounds[i] for i in range(3)):

@@ -39,13 +39,13 @@ if [ ! -x .venv/bin/python ]; then
   "$py" -m venv .venv
 fi
 
-# 3. The stack. pip cannot resolve lerobot 0.6.1 with robosuite 1.5.2 (mink pins numpy<2), so uv installs
-#    everything with numpy overridden to the range lerobot needs.
+# 3. The stack: the policy, the simulator extra and the test tools. pip cannot resolve lerobot 0.6.1 with
+#    robosuite 1.5.2 (mink pins numpy<2), so uv installs everything with numpy overridden to the range lerobot needs.
 stamp=.venv/.peract3d-installed
 want=$(cat pyproject.toml overrides.txt | sha256sum | cut -d' ' -f1)
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   .venv/bin/python -m pip install -q --disable-pip-version-check "uv>=0.5"
-  .venv/bin/python -m uv pip install --python .venv/bin/python --override overrides.txt -e .
+  .venv/bin/python -m uv pip install --python .venv/bin/python --override overrides.txt -e ".[sim,test]"
   echo "$want" > "$stamp"
 fi
 

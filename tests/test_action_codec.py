@@ -26,8 +26,9 @@ def test_round_trip(grid):
     action = random_actions(500, schema.WORKSPACE_BOUNDS, seed=grid)
     tg = codec.encode(action)
     assert tg.voxel.shape == (500, 3) and tg.rotation.shape == (500, 3)
-    assert (tg.voxel >= 0).all() and (tg.voxel < grid).all()
-    assert (tg.rotation >= 0).all() and (tg.rotation < 72).all()
+    lo = torch.tensor(schema.WORKSPACE_BOUNDS[:3], dtype=torch.float64)
+    size = (torch.tensor(schema.WORKSPACE_BOUNDS[3:], dtype=torch.float64) - lo) / grid
+    assert torch.equal(tg.voxel, torch.floor((action[:, :3].double() - lo) / size).long())  # the containing voxel
     back = codec.decode(tg.voxel, tg.rotation, tg.gripper, tg.collision)
     assert back.shape == (500, schema.ACTION_DIM)
     half_voxel = (torch.tensor(schema.WORKSPACE_BOUNDS[3:]) - torch.tensor(schema.WORKSPACE_BOUNDS[:3])) / grid / 2
@@ -81,14 +82,14 @@ def test_axis_aligned_rotations_keep_one_bin_under_noise():
 
 
 def test_flat_index_is_raster():
-    codec = ActionCodec(schema.WORKSPACE_BOUNDS, 100)
+    codec = ActionCodec(schema.WORKSPACE_BOUNDS, 100, 5.0)
     tg = codec.encode(random_actions(20, schema.WORKSPACE_BOUNDS))
     v = tg.voxel
     assert torch.equal(tg.flat_index, (v[:, 0] * 100 + v[:, 1]) * 100 + v[:, 2])
 
 
 def test_errors_name_the_problem():
-    codec = ActionCodec(schema.WORKSPACE_BOUNDS, 100)
+    codec = ActionCodec(schema.WORKSPACE_BOUNDS, 100, 5.0)
     good = random_actions(4, schema.WORKSPACE_BOUNDS)
     bad = good.clone()
     bad[2, 1] = float("nan")

@@ -1,12 +1,16 @@
 """SE(3) augmentation: points and action move together, within the stated ranges, and stay on the grid."""
 
 import math
+from dataclasses import replace
 
 import torch
 from scipy.spatial.transform import Rotation
 
 from lerobot_peract3d import schema
 from lerobot_peract3d.augmentation import AugmentationParams, se3_augment
+from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
+
+PERACT = AugmentationParams.from_policy_config(PerAct3DConfig(device="cpu"))  # PerAct's ranges
 
 
 def test_points_and_action_move_rigidly_together():
@@ -16,7 +20,7 @@ def test_points_and_action_move_rigidly_together():
     action[:, :3] = torch.tensor([0.15, 0.0, 1.2]) + (torch.rand(b, 3, generator=g) - 0.5) * 0.3
     action[:, 3:7] = torch.from_numpy(Rotation.random(b, random_state=0).as_quat()).float()
     points = action[:, None, :3] + torch.randn(b, 100, 3, generator=g) * 0.2
-    new_points, new_action = se3_augment(points, action, schema.WORKSPACE_BOUNDS, AugmentationParams(), generator=g)
+    new_points, new_action = se3_augment(points, action, schema.WORKSPACE_BOUNDS, PERACT, generator=g)
     t = new_action[:, :3] - action[:, :3]
     assert (t.abs() <= 0.125 + 1e-6).all() and t.abs().max() > 0.05
     # distances to the keyframe position are preserved, and the yaw is a multiple of 5 deg within +-45
@@ -43,7 +47,7 @@ def test_no_valid_candidate_means_no_augmentation():
     action[:, :3] = torch.tensor(schema.WORKSPACE_BOUNDS[:3])  # on the corner: most shifts leave the grid
     tight = (*schema.WORKSPACE_BOUNDS[:3], *(x + 1e-3 for x in schema.WORKSPACE_BOUNDS[:3]))
     points = torch.randn(2, 10, 3)
-    new_points, new_action = se3_augment(points, action, tight, AugmentationParams(max_tries=3),
+    new_points, new_action = se3_augment(points, action, tight, replace(PERACT, max_tries=3),
                                          generator=torch.Generator().manual_seed(0))
     torch.testing.assert_close(new_points, points)
     torch.testing.assert_close(new_action, action)

@@ -35,7 +35,7 @@ def test_train_with_in_training_eval_then_lerobot_eval(recorded_dataset, tmp_pat
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     out = tmp_path / "train"
     train = [str(BIN / "lerobot-train"), "--policy.type=peract3d", *TINY_CLI, f"--dataset.repo_id={RECORDED_REPO}",
-             f"--dataset.root={recorded_dataset}", "--dataset.depth_output_unit=m", "--policy.device=cpu",
+             f"--dataset.root={recorded_dataset}", "--policy.device=cpu",  # LeRobot's default depth unit (mm)
              "--policy.push_to_hub=false", "--wandb.enable=false", "--steps=2", "--batch_size=2", "--num_workers=0",
              "--save_freq=2", f"--output_dir={out}", "--env.type=robosuite_drawer", "--env_eval_freq=2",
              "--eval.n_episodes=1", "--eval.batch_size=1", "--env.episode_length=2"]
@@ -50,7 +50,8 @@ def test_train_with_in_training_eval_then_lerobot_eval(recorded_dataset, tmp_pat
     r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     info = json.loads((ev / "eval_info.json").read_text())
-    assert info["overall"]["n_episodes"] == 1 and info["overall"]["pc_success"] in (0.0, 100.0)
+    successes = info["per_task"][0]["metrics"]["successes"]  # our env's per-episode verdict, aggregated by LeRobot
+    assert len(successes) == 1 and info["overall"]["pc_success"] == 100.0 * bool(successes[0])
 
 
 @pytest.mark.slow

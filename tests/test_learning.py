@@ -17,21 +17,18 @@ Asserted after training (each on every training frame):
   an absolute floor and well above its value at initialization (which predicts nothing: F1 ~ 0).
 """
 
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).parent))
-from tiny_configs import RECORDED_REPO  # noqa: E402
+from tiny_configs import RECORDED_REPO
 
-from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: E402
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-from lerobot_peract3d import schema  # noqa: E402
-from lerobot_peract3d.configuration_peract3d import PerAct3DConfig  # noqa: E402
-from lerobot_peract3d.modeling_peract3d import PerAct3DPolicy  # noqa: E402
+from lerobot_peract3d import schema
+from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
+from lerobot_peract3d.modeling_peract3d import PerAct3DPolicy
 
 GRID = 50
 STEPS = 120
@@ -100,7 +97,7 @@ def test_learns_actions_and_reconstruction_on_recorded_demos(recorded_dataset):
     policy.eval()
     action = policy.select_action(train)
     target = train[schema.ACTION_KEY]
-    voxel_m = (policy.codec._lo_res("cpu")[1]).float()
+    voxel_m = (policy.codec.grid_origin_and_voxel("cpu")[1]).float()
     trans_err = ((action[:, :3] - target[:, :3]) / voxel_m).norm(dim=-1)  # voxels
     rot_err = rotation_bin_error(policy, action, target)
     f1 = occupancy_f1(policy, held)

@@ -1,26 +1,23 @@
 """Network shapes, losses (finite, consistent with their definitions) and a tiny overfit."""
 
-import math
-import sys
-from pathlib import Path
 
 import pytest
 import torch
 import torch.nn.functional as F
 
-sys.path.insert(0, str(Path(__file__).parent))
-from peract3d_scene import frame, to_policy_batch  # noqa: E402
+from benchmarks.synthetic_scene import frame, to_policy_batch
 
-from lerobot_peract3d import schema  # noqa: E402
-from lerobot_peract3d.configuration_peract3d import PerAct3DConfig  # noqa: E402
-from lerobot_peract3d.losses import (  # noqa: E402
+from lerobot_peract3d import schema
+from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
+from lerobot_peract3d.losses import (
     suggest_occupancy_weights, translation_loss, weighted_bce, rgb_loss,
 )
-from lerobot_peract3d.modeling_peract3d import PerAct3DPolicy  # noqa: E402
-from lerobot_peract3d.network import LocalDecoder, PerAct3DNetwork  # noqa: E402
-from lerobot_peract3d.text import tokenize  # noqa: E402
-from lerobot_peract3d.voxelizer import Voxelizer  # noqa: E402
-from tiny_configs import TINY_POLICY, tiny_network_config  # noqa: E402
+from lerobot_peract3d.modeling_peract3d import PerAct3DPolicy
+from lerobot_peract3d.network import LocalDecoder, PerAct3DNetwork
+from lerobot_peract3d.text import tokenize
+from lerobot_peract3d.observation import batch_to_points
+from lerobot_peract3d.voxelizer import Voxelizer, raster_to_patch_major
+from tiny_configs import TINY_POLICY, tiny_network_config
 
 
 def tiny_policy(**kw) -> PerAct3DPolicy:
@@ -78,26 +75,36 @@ def test_text_tokens_tell_drawers_apart():
 
 
 @pytest.mark.parametrize("reconstruction", ["none", "full", "masked"])
-def test_losses_finite_incl_empty_cloud(reconstruction):
+def test_empty_cloud_is_refused_and_losses_stay_finite_on_an_empty_grid(reconstruction):
+    """A sample without one valid point is refused by the policy (it would act on nothing). Below that check the
+    network and losses stay finite on a sample with an empty grid (what a fully masked sample is)."""
     policy = tiny_policy(reconstruction=reconstruction)
     policy.train()
     batch = to_policy_batch([frame(seed=0), frame(seed=1)])
     for cam in schema.CAMERAS:  # second sample: every depth invalid
         batch[schema.depth_key(cam)][1] = float("nan")
-    loss, info = policy(batch)
+    with pytest.raises(ValueError, match="sample 1 has no valid depth point inside the workspace"):
+        policy(batch)
+    with pytest.raises(ValueError, match="sample 1 has no valid depth point inside the workspace"):
+        policy.eval().select_action(batch)
+
+    policy.train()
+    good = to_policy_batch([frame(seed=0), frame(seed=1)])
+    obs = batch_to_points(good, policy.config)
+    vox = policy.voxelizer(obs.points, obs.colors, obs.valid & (torch.arange(2)[:, None] == 0))  # sample 1 empty
+    assert vox.patch_occupied[1].sum() == 0
+    tg = policy.codec.encode(good[schema.ACTION_KEY])
+    p3 = policy.config.patch_size**3
+    target = raster_to_patch_major(tg.voxel, vox.grid, vox.patch)
+    rows = torch.arange(vox.patch_id.numel())
+    out = policy.model(vox.patch_features, vox.patch_sample, vox.patch_id, torch.ones_like(rows, dtype=torch.bool),
+                       None, obs.proprio, obs.tasks, offset_patch=target // p3, occupancy=True, recon_rows=rows)
+    loss = translation_loss(out.translation_patch, out.translation_offset, target // p3, target % p3)
+    loss = loss + weighted_bce(out.occupancy_patch, vox.patch_occupied, 0.9) + rgb_loss(
+        out.rgb, vox.voxel_rgb, vox.voxel_occupied, 0.85)
     assert torch.isfinite(loss)
-    expected = {"translation", "rotation", "gripper", "collision"} | (
-        set() if reconstruction == "none" else {"occupancy", "rgb"})
-    assert expected <= set(info) and all(math.isfinite(info[k]) for k in expected)
     loss.backward()
     assert all(torch.isfinite(p.grad).all() for p in policy.parameters() if p.grad is not None)
-    for cam in schema.CAMERAS:  # an all-invalid batch still gives finite losses and an action
-        batch[schema.depth_key(cam)][:] = 0.0
-    loss, _ = policy(batch)
-    assert torch.isfinite(loss)
-    policy.eval()
-    action = policy.select_action(batch)
-    assert action.shape == (2, schema.ACTION_DIM) and torch.isfinite(action).all()
 
 
 def test_tiny_model_overfits_and_uses_language():

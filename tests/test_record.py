@@ -6,12 +6,15 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
 from conversion import record
+from conversion.reader import dataset_problems, open_dataset
+from conversion.staging import KILL_AT_ENV, staging_dir
 from lerobot_peract3d import schema
 from lerobot_peract3d.geometry import depth_to_world_points, valid_depth_mask
 
@@ -162,18 +165,21 @@ def test_killed_mid_episode_keeps_finished_episodes(tmp_path, sig):
     # a shell that starts this test in the background hands its children SIGINT ignored: give it back
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=open(tmp_path / "stderr.txt", "w"),
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
-    info = root / "meta" / "info.json"
+    first_done = staging_dir(root) / "episode-000000"
     deadline = time.time() + 240
     while time.time() < deadline:  # wait for the first finished episode, then kill during the second
-        if info.is_file() and json.loads(info.read_text()).get("total_episodes", 0) >= 1:
+        if first_done.is_dir():
             break
         time.sleep(0.5)
     time.sleep(3.0)
     proc.send_signal(sig)
-    proc.wait(timeout=60)
-    if sig == signal.SIGINT:  # the message counts the finished episode
+    proc.wait(timeout=120)
+    if sig == signal.SIGINT:  # SIGINT commits the finished episode before exiting, and counts it
         assert "interrupted: 1 finished episodes are saved" in (tmp_path / "stderr.txt").read_text()
-    ds = LeRobotDataset(REPO, root=root, depth_output_unit="m")
+        assert not staging_dir(root).exists()
+        ds = LeRobotDataset(REPO, root=root, depth_output_unit="m")
+    else:  # SIGKILL leaves it staged; our reader (and the next recorder run) commits it
+        ds = open_dataset(REPO, root)
     assert ds.meta.total_episodes == 1
     first_len = ds.num_frames
     _ = ds[first_len - 1]
@@ -214,10 +220,18 @@ def test_push_is_lerobots_push_to_hub(recorded, monkeypatch):
     """--push-to-hub is one call of LeRobot's own push_to_hub on the recorded dataset (no network here)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    from lerobot.datasets.utils import create_lerobot_dataset_card
+
     calls = []
     monkeypatch.setattr(LeRobotDataset, "push_to_hub", lambda self, **kw: calls.append((self.repo_id, self.root, kw)))
     record.push("user/open_drawer", recorded, private=True)
-    assert calls == [("user/open_drawer", recorded, {"private": True})]
+    (repo_id, root, kw), = calls
+    assert (repo_id, root, kw.pop("private")) == ("user/open_drawer", recorded, True)
+    # the card LeRobot's push renders from those arguments (its own template, offline)
+    card = str(create_lerobot_dataset_card(dataset_info=LeRobotDataset(REPO, root=recorded).meta.info, **kw))
+    for text in ("peract3d", "rgbd", "robosuite", "camera-to-world, OpenCV axes", "observation.images.front_depth",
+                 "Self-Supervised 3D Representation Learning for Robotics", "Perceiver-Actor", '"total_episodes": 2'):
+        assert text in card, text
 
 
 def test_inspect_draws_the_fused_cloud(recorded, tmp_path):
@@ -262,3 +276,81 @@ def test_resume_refuses_an_inconsistent_dataset_and_overwrites_nothing(recorded,
     assert {p: p.read_bytes() for p in root.rglob("*") if p.is_file()} == before
     with pytest.raises(DatasetError, match=expected.replace(".", r"\.")):
         open_dataset(REPO, root)
+
+
+# (stage, episodes in the dataset once recovered): a finished episode is never lost, a partial one is dropped
+KILL_STAGES = [("episode_written", 2), ("episode_staged", 3), ("merged", 3), ("journal", 3), ("old_root_aside", 3),
+               ("merged_in", 3)]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("stage,episodes", KILL_STAGES)
+def test_kill_at_every_stage_of_the_write_loses_no_finished_episode(recorded, tmp_path, stage, episodes):
+    """SIGKILL the recorder at each stage of its write path (fault points in conversion/staging.py and record.py):
+    root is always a consistent committed dataset or absent mid-swap; the reader recovers it with every finished
+    episode, and --resume then continues with the next seed. 2 episodes (seeds 8, 9) are there before."""
+    import shutil
+
+    root = tmp_path / "ds"
+    shutil.copytree(recorded, root)
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), KILL_AT_ENV: stage}
+    cmd = [sys.executable, "-m", "conversion.record", *_args(root, "--episodes", "1", "--resume")]
+    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == -signal.SIGKILL, r.stderr[-2000:]
+    if root.exists():
+        assert dataset_problems(root) == []  # never a half-written root
+    else:
+        assert stage == "old_root_aside"
+    ds = open_dataset(REPO, root)
+    assert ds.meta.total_episodes == episodes and not staging_dir(root).exists()
+    _ = ds[ds.num_frames - 1]
+    assert record.main(_args(root, "--episodes", "1", "--resume")) == 0
+    ds = open_dataset(REPO, root)
+    seeds = sorted(set(np.stack(ds.hf_dataset.with_format("numpy")[schema.EPISODE_SEED_KEY]).ravel().tolist()))
+    assert seeds == list(range(8, 8 + episodes + 1))  # nothing lost, nothing recorded twice
+    assert dataset_problems(root) == []
+
+
+@pytest.mark.slow
+def test_ten_episodes_pack_into_lerobots_files(tmp_path):
+    """10 episodes -> as many files as LeRobot's own writer makes for them in one go (one data file and one
+    episodes file below 100 MB), not one pair per episode."""
+    root = tmp_path / "ds"
+    assert record.main(_args(root, "--episodes", "10", "--seed", "20", "--frames", "keyframes", "--every", "50")) == 0
+    assert len(list((root / "data").rglob("*.parquet"))) == 1
+    assert len(list((root / "meta" / "episodes").rglob("*.parquet"))) == 1
+    assert open_dataset(REPO, root).meta.total_episodes == 10
+
+
+@pytest.mark.slow
+def test_lerobot_edit_dataset_output_still_opens_and_trains(recorded, tmp_path):
+    """LeRobot's own tools write fresh metadata (no meta/peract3d.json): delete an episode, then merge with the
+    original; our reader still knows the schema from the features' info, and the policy trains on the result."""
+    from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
+    from lerobot_peract3d.modeling_peract3d import PerAct3DPolicy
+    from tiny_configs import TINY_POLICY
+
+    edit = str(Path(sys.executable).with_name("lerobot-edit-dataset"))
+    env = {**os.environ, "HF_HUB_OFFLINE": "1"}
+    cut, merged = tmp_path / "cut", tmp_path / "merged"
+    for cmd in ([edit, f"--repo_id={REPO}", f"--root={recorded}", "--new_repo_id=local/cut", f"--new_root={cut}",
+                 "--operation.type=delete_episodes", "--operation.episode_indices=[0]"],
+                [edit, "--new_repo_id=local/merged", f"--new_root={merged}", "--operation.type=merge",
+                 f"--operation.repo_ids=['local/cut', '{REPO}']", f"--operation.roots=['{cut}', '{recorded}']"]):
+        r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    assert not (merged / record.METADATA_FILE).exists()  # LeRobot's tools drop our file: the info carries it
+    info = json.loads((merged / "meta" / "info.json").read_text())["features"]
+    assert "camera-to-world" in info[schema.extrinsics_key("front")]["info"]["convention"]
+    assert open_dataset("local/cut", cut).meta.total_episodes == 1
+    ds = open_dataset("local/merged", merged)
+    assert ds.meta.total_episodes == 3
+    policy = PerAct3DPolicy(PerAct3DConfig(**TINY_POLICY))
+    opt = torch.optim.AdamW(policy.parameters(), lr=1e-3)
+    loader = torch.utils.data.DataLoader(ds, batch_size=2, shuffle=True, generator=torch.Generator().manual_seed(0))
+    for _, batch in zip(range(2), loader):
+        loss, _ = policy.forward(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        assert torch.isfinite(loss)

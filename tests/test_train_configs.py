@@ -15,7 +15,6 @@ import sys
 from pathlib import Path
 
 import draccus
-import pytest
 from safetensors.torch import load_file
 
 from lerobot.configs.train import TrainPipelineConfig
@@ -23,7 +22,6 @@ from lerobot.configs.train import TrainPipelineConfig
 import lerobot_peract3d.configuration_peract3d  # noqa: F401  (registers the "peract3d" policy type)
 from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
 
-sys.path.insert(0, str(Path(__file__).parent))
 from tiny_configs import RECORDED_REPO, TINY_POLICY  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]

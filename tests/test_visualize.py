@@ -1,18 +1,15 @@
 """`python -m lerobot_peract3d.visualize` on a tiny saved checkpoint and a real recorded frame, and the
 `PerAct3DPolicy.reconstruct` it draws from."""
 
-import sys
-from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).parent))
-from tiny_configs import RECORDED_REPO, TINY_POLICY  # noqa: E402
+from tiny_configs import RECORDED_REPO, TINY_POLICY
 
-from lerobot_peract3d import visualize  # noqa: E402
-from lerobot_peract3d.configuration_peract3d import PerAct3DConfig  # noqa: E402
-from lerobot_peract3d.modeling_peract3d import PerAct3DPolicy  # noqa: E402
-from lerobot_peract3d.voxelizer import patch_major_to_raster  # noqa: E402
+from lerobot_peract3d import visualize
+from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
+from lerobot_peract3d.modeling_peract3d import PerAct3DPolicy
+from lerobot_peract3d.voxelizer import patch_major_to_raster
 
 
 def test_writes_a_png_from_a_saved_checkpoint(recorded_dataset, tmp_path, capsys):

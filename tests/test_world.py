@@ -7,6 +7,7 @@ from scipy.spatial import cKDTree
 
 from lerobot_peract3d import schema
 from lerobot_peract3d.action_codec import ActionCodec
+from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
 from lerobot_peract3d.geometry import depth_to_world_points, valid_depth_mask
 from lerobot_peract3d.sim.cabinet import spec_for
 from lerobot_peract3d.sim.cameras import InvalidFrameError, validate_frame
@@ -109,7 +110,8 @@ def test_expert_opens_and_keyframe_replay_opens(world, condition, drawer, seed):
     np.testing.assert_allclose(actions[k0 - 1, :3], demo.states[k0, :3])
     # replayed as the policy would act: through the codec (1 cm voxel centres, 5 deg bins of the grasp's
     # canonical mirror), the env reaching the nearer mirror
-    codec = ActionCodec()
+    cfg = PerAct3DConfig(device="cpu")
+    codec = ActionCodec(cfg.scene_bounds, cfg.voxel_size, cfg.rotation_resolution_deg)
     t = codec.encode(torch.from_numpy(demo.keyframe_actions()).float())
     world.reset_episode(demo.episode)
     gripper_open = True

@@ -14,6 +14,7 @@ import numpy as np
 
 from lerobot_peract3d.schema import CONDITIONS, DRAWERS
 
+TRAY_WALL_HALF_M = 0.004  # half-thickness of a drawer tray's floor and walls
 TRAINING_BODY_RGBA = (0.78, 0.72, 0.62, 1.0)  # the training appearance: a beige body
 TRAINING_HANDLE_RGBA = (0.25, 0.25, 0.27, 1.0)  # dark grey handles
 # Colours the variations draw from; none is close to the training beige.
@@ -140,15 +141,16 @@ def cabinet_xml(spec: CabinetSpec, textures_dir: str) -> str:
                 f'<geom name="{name}_post{k}" type="cylinder" fromto="{_fmt(hd, s * (half_len - r), 0, hx, s * (half_len - r), 0)}" size="{_fmt(r * 0.8)}" material="handle_mat" group="0"/>'
                 for k, s in ((0, 1), (1, -1)))
         tray_h = fh * 0.8
+        w = TRAY_WALL_HALF_M
         drawers.append(f"""
       <body name="{name}_drawer" pos="0 0 {zc:.5g}">
         <inertial pos="0 0 0" mass="1.0" diaginertia="0.01 0.01 0.01"/>
         <joint name="{name}_slide" type="slide" axis="1 0 0" range="0 {SLIDE_RANGE_M}" limited="true" damping="8" frictionloss="1" armature="0.01"/>
         {_box(f"{name}_front", (hd - t / 2, 0, 0), (t / 2, fw, fh), "drawer_mat")}
-        {_box(f"{name}_floor", (hd - t - box_depth / 2, 0, -fh + 0.004), (box_depth / 2, fw - 0.004, 0.004), "drawer_mat")}
-        {_box(f"{name}_wall_l", (hd - t - box_depth / 2, fw - 0.004, -fh + tray_h), (box_depth / 2, 0.004, tray_h), "drawer_mat")}
-        {_box(f"{name}_wall_r", (hd - t - box_depth / 2, -fw + 0.004, -fh + tray_h), (box_depth / 2, 0.004, tray_h), "drawer_mat")}
-        {_box(f"{name}_wall_b", (hd - t - box_depth + 0.004, 0, -fh + tray_h), (0.004, fw - 0.008, tray_h), "drawer_mat")}
+        {_box(f"{name}_floor", (hd - t - box_depth / 2, 0, -fh + w), (box_depth / 2, fw - w, w), "drawer_mat")}
+        {_box(f"{name}_wall_l", (hd - t - box_depth / 2, fw - w, -fh + tray_h), (box_depth / 2, w, tray_h), "drawer_mat")}
+        {_box(f"{name}_wall_r", (hd - t - box_depth / 2, -fw + w, -fh + tray_h), (box_depth / 2, w, tray_h), "drawer_mat")}
+        {_box(f"{name}_wall_b", (hd - t - box_depth + w, 0, -fh + tray_h), (w, fw - 2 * w, tray_h), "drawer_mat")}
         {bar}{posts}
         <site name="{name}_handle" pos="{_fmt(hx, 0, 0)}" size="0.005" rgba="1 0 0 0"/>
       </body>""")

@@ -71,4 +71,4 @@ def run_expert(world, on_step: StepHook | None = None) -> bool:
         move_to(world, wp.pos, wp.rot, wp.gripper, on_step)
         if wp.then_gripper is not None:
             set_gripper(world, wp.then_gripper, on_step)
-    return bool(world._check_success())
+    return world.success()

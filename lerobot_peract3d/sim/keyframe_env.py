@@ -114,7 +114,7 @@ class DrawerKeyframeEnv(gym.Env):
             raise RuntimeError("call reset() before step()")
         self._gripper_open = execute_keyframe(self.world, action, self._gripper_open)
         self._steps += 1
-        success = bool(self.world._check_success())
+        success = self.world.success()
         truncated = self._steps >= self.max_keyframes and not success
         info = {"is_success": success, "task": self.task_description,
                 "opening": self.world.drawer_opening(self.world.episode.drawer)}

@@ -23,10 +23,13 @@ from lerobot_peract3d.sim.cameras import CameraFrame, add_static_cameras, render
 
 SUCCESS_OPENING_M = 0.15  # a drawer counts as open once its slide joint is past 15 cm
 TABLE_TOP_Z = 0.8
-# Cabinet placement, drawn per episode: centre (x, y) ranges and yaw about world -x (facing the robot).
+# Cabinet placement, drawn per episode: centre (x, y) ranges and yaw about world z (0: the drawers face the robot).
 CABINET_X_RANGE = (0.28, 0.36)
 CABINET_Y_RANGE = (-0.10, 0.10)
 CABINET_YAW_RANGE_DEG = (-45.0, 45.0)
+# second word of an episode's seed sequence: the placement draw gets a stream of its own, apart from other
+# generators seeded with the same episode seed
+EPISODE_DRAW_STREAM = 7103
 
 
 @dataclass(frozen=True)
@@ -47,7 +50,7 @@ def draw_episode(seed: int, condition: str = "open_drawer", drawer: str = "rando
         raise ValueError(f"unknown condition {condition!r}; expected one of {CONDITIONS}")
     if drawer != "random" and drawer not in DRAWERS:
         raise ValueError(f"unknown drawer {drawer!r}; expected one of {DRAWERS} or 'random'")
-    rng = np.random.default_rng([seed, 7103])
+    rng = np.random.default_rng([seed, EPISODE_DRAW_STREAM])
     xy = (float(rng.uniform(*CABINET_X_RANGE)), float(rng.uniform(*CABINET_Y_RANGE)))
     yaw = float(np.deg2rad(rng.uniform(*CABINET_YAW_RANGE_DEG)))
     picked = DRAWERS[int(rng.integers(len(DRAWERS)))]
@@ -128,8 +131,12 @@ class CabinetWorld(ManipulationEnv):
             self.sim._render_context_offscreen.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
         self.sim.forward()
 
-    def _check_success(self):
-        return self.drawer_opening(self.episode.drawer) > SUCCESS_OPENING_M
+    def _check_success(self):  # robosuite's hook (its reward and done logic call it)
+        return self.success()
+
+    def success(self) -> bool:
+        """The episode's drawer is open by more than SUCCESS_OPENING_M."""
+        return bool(self.drawer_opening(self.episode.drawer) > SUCCESS_OPENING_M)
 
     def reward(self, action=None):
         return float(self._check_success())

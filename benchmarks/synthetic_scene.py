@@ -1,5 +1,6 @@
-"""A synthetic RGB-D scene for the policy tests: a table plane and a box, ray-cast analytically into the
-schema's four cameras (OpenCV axes, robosuite-style K). Pure numpy, deterministic."""
+"""A synthetic RGB-D scene for the policy tests and the speed benchmark without a dataset: a table plane and a
+box, ray-cast analytically into the schema's four cameras (OpenCV axes, robosuite-style K). Pure numpy,
+deterministic."""
 
 from __future__ import annotations
 
@@ -80,6 +81,10 @@ def frame(box_centre=(0.2, 0.05, 0.9), box_half=0.08, drawer="top", seed=0) -> d
     out[schema.IS_KEYFRAME_KEY] = np.array([0], np.int64)
     out[schema.NEXT_KEYFRAME_KEY] = np.array([1], np.int64)
     out[schema.CONTROLLER_KEY] = np.zeros(len(schema.CONTROLLER_NAMES), np.float32)
+    out[schema.SIM_TIME_KEY] = np.zeros(1, np.float32)
+    out[schema.EPISODE_SEED_KEY] = np.array([seed], np.int64)
+    out[schema.EPISODE_CONDITION_KEY] = np.array([0], np.int64)
+    out[schema.EPISODE_DRAWER_KEY] = np.array([schema.DRAWERS.index(drawer)], np.int64)
     out["task"] = schema.instruction(drawer)
     return out
 
