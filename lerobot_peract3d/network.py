@@ -34,6 +34,7 @@ K patches per sample with offsets, n = patches per axis (P^3 = n^3), c local cha
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, fields
 
 import torch
@@ -190,6 +191,15 @@ class Decoded:
     coarse: Tensor  # (B, P^3, 2) query-linear logits: translation (decoder="query"), occupancy
 
 
+@dataclass
+class Local:
+    """The translation decoder's output: what the heads read."""
+
+    patch_logits: Tensor  # (B, P^3) translation logit of every patch
+    pooled: list[Tensor]  # global features for the rotation/gripper/collision MLP: [(B, c)] or []
+    features: Callable[[Tensor], Tensor]  # patches (B, K) -> local features (B, K, hidden)
+
+
 class LocalDecoder(nn.Module):
     """Translation decoder with weights shared over the patch grid (see the module docstring).
 
@@ -324,56 +334,8 @@ class PerAct3DNetwork(nn.Module):
         occupancy and RGB for (sorted by sample)."""
         enc = self.encode(patch_features, patch_sample, patch_id, visible, proprio, texts)
         dec = self.decode(enc, patch_sample, patch_id, hidden)
-        b, dev = proprio.shape[0], proprio.device
-        samples = torch.arange(b, device=dev)
-
-        # ---- local: translation patch logits, and a feature function for chosen patches ----
-        if self.cfg.decoder == "local":
-            ld = self.local_decoder
-            vis = patch_features[enc.rows][..., 3:7].flatten(1)  # (Nv, p^3 * 4) RGB + occupancy, no coordinates
-            emb = torch.zeros(b, self.num_patches, self.cfg.local_channels, device=dev, dtype=enc.tok.dtype)
-            emb[patch_sample[enc.rows], patch_id[enc.rows]] = ld.content_embed(vis)  # (B, P^3, c)
-            flags = torch.stack([dec.kind >= 2, dec.kind == 1], -1).to(emb.dtype)  # (B, P^3, 2) visible, hidden
-            # readout(attn @ vo + out_bias) without building the (B, P^3, d) attention output
-            readout = (dec.attn @ (dec.vo @ ld.readout.weight.T)
-                       + ld.readout(self.dec_out.bias))  # (B, P^3, c)
-            patch_logits, feats = ld(emb, readout, flags, enc.cond)
-            global_feat = [feats.amax(1)]  # (B, c)
-
-            def local_features(patches: Tensor) -> Tensor:  # (B, K) -> (B, K, hidden)
-                return self.local_decoder.patch_features(feats, emb, patches)
-        else:
-            patch_logits, global_feat = dec.coarse[..., 0], []
-
-            def local_features(patches: Tensor) -> Tensor:  # (B, K) -> (B, K, d)
-                k = patches.shape[1]
-                return self.fine(enc, dec, samples.repeat_interleave(k), patches.flatten()).reshape(b, k, -1)
-
-        # ---- heads ----
-        if offset_patch is not None:  # training: teacher forcing at the target's patch
-            local = local_features(offset_patch[:, None])[:, 0]  # (B, hidden)
-            offsets, candidates = self.offset_head(local), None  # (B, p^3)
-        else:
-            k = self.num_patches if top_patches is None else min(top_patches, self.num_patches)
-            candidates = (patch_logits.topk(k, -1).indices if k < self.num_patches
-                          else torch.arange(k, device=dev).expand(b, k))  # (B, K)
-            h = local_features(candidates)  # (B, K, hidden)
-            offsets = self.offset_head(h)  # (B, K, p^3)
-            lp = patch_logits.log_softmax(-1).gather(1, candidates)[..., None] + offsets.log_softmax(-1)
-            local = h[samples, lp.flatten(1).argmax(-1) // offsets.shape[-1]]  # (B, hidden) at the chosen patch
-        occ_voxel = rgb = None
-        if recon_rows is not None:
-            yr = self.fine(enc, dec, patch_sample[recon_rows], patch_id[recon_rows])  # (R, d)
-            occ_voxel = self.occupancy_head(yr)  # (R, p^3)
-            rgb = torch.tanh(self.rgb_head(yr)).reshape(recon_rows.numel(), self.cfg.patch**3, 3)  # (R, p^3, 3)
-        out = self.action_mlp(torch.cat([enc.cond, local, *global_feat], -1))  # (B, 3 * bins + 4)
-        nb = self.cfg.rotation_bins
-        return NetworkOutput(
-            translation_patch=patch_logits, translation_offset=offsets,
-            rotation=out[:, :3 * nb].reshape(b, 3, nb), gripper=out[:, 3 * nb:3 * nb + 2],
-            collision=out[:, 3 * nb + 2:], occupancy_patch=dec.coarse[..., 1] if occupancy else None,
-            occupancy_voxel=occ_voxel, rgb=rgb, offset_patches=candidates,
-        )
+        loc = self.local(enc, dec, patch_features, patch_sample, patch_id)
+        return self.heads(enc, dec, loc, patch_sample, patch_id, offset_patch, top_patches, occupancy, recon_rows)
 
     def encode(self, patch_features: Tensor, patch_sample: Tensor, patch_id: Tensor, visible: Tensor,
                proprio: Tensor, texts: list[str]) -> Encoded:
@@ -428,6 +390,60 @@ class PerAct3DNetwork(nn.Module):
                   + dyn_table + self.patch_pos @ w_dyn  # q . dynamic, content and position parts
                   + F.linear(prop, w_head) + prop @ w_dyn)  # (B, P^3, 2); the proprio part of q, per sample
         return Decoded(attn=attn, vo=vo, table=table, kind=kind, coarse=coarse)
+
+    def local(self, enc: Encoded, dec: Decoded, patch_features: Tensor, patch_sample: Tensor,
+              patch_id: Tensor) -> Local:
+        """Translation patch logits, pooled features and a local-feature function, from the chosen decoder."""
+        b, dev = enc.prop.shape[0], enc.prop.device
+        if self.cfg.decoder == "query":
+            samples = torch.arange(b, device=dev)
+
+            def query_features(patches: Tensor) -> Tensor:  # (B, K) -> (B, K, d)
+                k = patches.shape[1]
+                return self.fine(enc, dec, samples.repeat_interleave(k), patches.flatten()).reshape(b, k, -1)
+
+            return Local(patch_logits=dec.coarse[..., 0], pooled=[], features=query_features)
+        ld = self.local_decoder
+        vis = patch_features[enc.rows][..., 3:7].flatten(1)  # (Nv, p^3 * 4) RGB + occupancy, no coordinates
+        emb = torch.zeros(b, self.num_patches, self.cfg.local_channels, device=dev, dtype=enc.tok.dtype)
+        emb[patch_sample[enc.rows], patch_id[enc.rows]] = ld.content_embed(vis)  # (B, P^3, c)
+        flags = torch.stack([dec.kind >= 2, dec.kind == 1], -1).to(emb.dtype)  # (B, P^3, 2) visible, hidden
+        # readout(attn @ vo + out_bias) without building the (B, P^3, d) attention output
+        readout = dec.attn @ (dec.vo @ ld.readout.weight.T) + ld.readout(self.dec_out.bias)  # (B, P^3, c)
+        patch_logits, feats = ld(emb, readout, flags, enc.cond)  # (B, P^3), (B, P^3, c)
+        return Local(patch_logits=patch_logits, pooled=[feats.amax(1)],
+                     features=lambda patches: ld.patch_features(feats, emb, patches))
+
+    def heads(self, enc: Encoded, dec: Decoded, loc: Local, patch_sample: Tensor, patch_id: Tensor,
+              offset_patch: Tensor | None, top_patches: int | None, occupancy: bool,
+              recon_rows: Tensor | None) -> NetworkOutput:
+        """In-patch offsets at the target patch (training) or the candidates (inference); reconstruction of the
+        requested rows; rotation, gripper and collision from the pooled and local features."""
+        b, dev = enc.prop.shape[0], enc.prop.device
+        if offset_patch is not None:  # training: teacher forcing at the target's patch
+            local = loc.features(offset_patch[:, None])[:, 0]  # (B, hidden)
+            offsets, candidates = self.offset_head(local), None  # (B, p^3)
+        else:
+            k = self.num_patches if top_patches is None else min(top_patches, self.num_patches)
+            candidates = (loc.patch_logits.topk(k, -1).indices if k < self.num_patches
+                          else torch.arange(k, device=dev).expand(b, k))  # (B, K)
+            h = loc.features(candidates)  # (B, K, hidden)
+            offsets = self.offset_head(h)  # (B, K, p^3)
+            lp = loc.patch_logits.log_softmax(-1).gather(1, candidates)[..., None] + offsets.log_softmax(-1)
+            local = h[torch.arange(b, device=dev), lp.flatten(1).argmax(-1) // offsets.shape[-1]]  # (B, hidden)
+        occ_voxel = rgb = None
+        if recon_rows is not None:
+            yr = self.fine(enc, dec, patch_sample[recon_rows], patch_id[recon_rows])  # (R, d)
+            occ_voxel = self.occupancy_head(yr)  # (R, p^3)
+            rgb = torch.tanh(self.rgb_head(yr)).reshape(recon_rows.numel(), self.cfg.patch**3, 3)  # (R, p^3, 3)
+        out = self.action_mlp(torch.cat([enc.cond, local, *loc.pooled], -1))  # (B, 3 * bins + 4)
+        nb = self.cfg.rotation_bins
+        return NetworkOutput(
+            translation_patch=loc.patch_logits, translation_offset=offsets,
+            rotation=out[:, :3 * nb].reshape(b, 3, nb), gripper=out[:, 3 * nb:3 * nb + 2],
+            collision=out[:, 3 * nb + 2:], occupancy_patch=dec.coarse[..., 1] if occupancy else None,
+            occupancy_voxel=occ_voxel, rgb=rgb, offset_patches=candidates,
+        )
 
     def fine(self, enc: Encoded, dec: Decoded, rs: Tensor, ps: Tensor) -> Tensor:
         """Decoded + refined features (R, d) of patches ps of samples rs (rows sorted by sample)."""

@@ -10,6 +10,7 @@ stream is shifted by one draw (measured: resumed weights differ from the straigh
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -82,10 +83,13 @@ def test_resume_continues_a_run_exactly(recorded_dataset, tmp_path):
               *deterministic]
     straight, split = tmp_path / "straight", tmp_path / "split"
     _train(*common, "--steps=4", "--save_freq=4", f"--output_dir={straight}")
-    _train(*common, "--steps=2", "--save_freq=2", f"--output_dir={split}")
+    # a run of the same length interrupted after its step-2 checkpoint (the lr schedule spans the whole run)
+    _train(*common, "--steps=4", "--save_freq=2", f"--output_dir={split}")
+    shutil.rmtree(split / "checkpoints" / "000004")
+    (split / "checkpoints" / "last").unlink()
+    (split / "checkpoints" / "last").symlink_to("000002")
     last = split / "checkpoints" / "last" / "pretrained_model"
-    assert json.loads((last / "train_config.json").read_text())["steps"] == 2
-    _train("--resume=true", f"--config_path={last / 'train_config.json'}", "--steps=4")
+    _train("--resume=true", f"--config_path={last / 'train_config.json'}")
 
     a, b = straight / "checkpoints" / "000004", split / "checkpoints" / "000004"
     assert json.loads((b / "training_state" / "training_step.json").read_text())["step"] == 4
