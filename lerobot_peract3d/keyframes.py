@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from lerobot_peract3d.schema import MAX_KEYFRAMES
+
 STOP_VELOCITY = 0.1  # rad/s: every joint this close to zero counts as stopped
 STOP_COOLDOWN = 4  # frames after a stop before another stop may fire
 MERGE_POS_M = 0.02  # a keyframe this close to the previous one, with the same gripper state, adds nothing
@@ -69,6 +71,12 @@ def find_keyframes(joint_vel: np.ndarray, gripper_open: np.ndarray, eef_pos: np.
             k += 1
         merged[j] = k
     return merged
+
+
+def peract_time(keyframes_reached):
+    """PerAct's time input, 1 - 2 k / K for k keyframes reached (capped at K = schema.MAX_KEYFRAMES): the one
+    formula the recorder's states and the eval env's observations share. Scalar or array in, same out."""
+    return 1.0 - 2.0 * np.minimum(keyframes_reached, MAX_KEYFRAMES) / MAX_KEYFRAMES
 
 
 def next_keyframe_index(num_frames: int, keyframes: list[int]) -> np.ndarray:

@@ -10,8 +10,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from lerobot_peract3d.keyframes import find_keyframes, next_keyframe_index
-from lerobot_peract3d.schema import ACTION_DIM, MAX_KEYFRAMES, STATE_SLICES
+from lerobot_peract3d.keyframes import find_keyframes, next_keyframe_index, peract_time
+from lerobot_peract3d.schema import ACTION_DIM, STATE_SLICES
 from lerobot_peract3d.sim.cameras import CameraFrame
 from lerobot_peract3d.sim.expert import run_expert
 from lerobot_peract3d.sim.motion import GRIPPER_OPEN
@@ -80,5 +80,5 @@ def record_demo(world: CabinetWorld, episode: EpisodeSpec, render: bool = True) 
     demo.keyframes = find_keyframes(demo.joint_vel, demo.gripper_open, demo.states[:, :3], demo.states[:, 3:7])
     # PerAct's time input: 1 - 2 k / K with k the keyframes reached so far (the same count the eval env uses)
     reached = np.searchsorted(np.asarray(demo.keyframes), np.arange(demo.num_frames), side="right")
-    demo.states[:, STATE_SLICES["time"]] = (1.0 - 2.0 * np.minimum(reached, MAX_KEYFRAMES) / MAX_KEYFRAMES)[:, None]
+    demo.states[:, STATE_SLICES["time"]] = peract_time(reached)[:, None]
     return demo

@@ -17,7 +17,8 @@ from robosuite.models.arenas import TableArena
 from robosuite.models.objects import MujocoXMLObject
 from robosuite.models.tasks import ManipulationTask
 
-from lerobot_peract3d.schema import CAMERAS, CONDITIONS, DRAWERS, IMAGE_HEIGHT, IMAGE_WIDTH, MAX_KEYFRAMES, STATE_DIM
+from lerobot_peract3d.keyframes import peract_time
+from lerobot_peract3d.schema import CAMERAS, CONDITIONS, DRAWERS, IMAGE_HEIGHT, IMAGE_WIDTH, STATE_DIM
 from lerobot_peract3d.sim.cabinet import CabinetSpec, spec_for, write_cabinet_xml
 from lerobot_peract3d.sim.cameras import CameraFrame, add_static_cameras, render_cameras
 
@@ -176,8 +177,7 @@ class CabinetWorld(ManipulationEnv):
     def state_vector(self, gripper_open: float, keyframe_step: int) -> np.ndarray:
         """observation.state (schema.STATE_NAMES): grip pose, gripper state, fingers, PerAct's time."""
         pos, rot = self.grip_pose()
-        time = 1.0 - 2.0 * min(keyframe_step, MAX_KEYFRAMES) / MAX_KEYFRAMES
-        state = np.concatenate([pos, rot.as_quat(), [gripper_open], self.finger_qpos(), [time]])
+        state = np.concatenate([pos, rot.as_quat(), [gripper_open], self.finger_qpos(), [peract_time(keyframe_step)]])
         assert state.shape == (STATE_DIM,)
         return state.astype(np.float32)
 
