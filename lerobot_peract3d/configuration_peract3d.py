@@ -16,6 +16,7 @@ from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 from lerobot_peract3d import schema
 
 RECONSTRUCTION_MODES = ("none", "full", "masked")
+MASK_SCOPES = ("input", "encoder", "reconstruction")
 
 
 @PreTrainedConfig.register_subclass("peract3d")
@@ -54,6 +55,11 @@ class PerAct3DConfig(PreTrainedConfig):
         reconstruction: "none" (PerAct), "full" or "masked" (the paper's rows).
         mask_ratio: fraction of patches hidden on a masked sample (paper: 0.8).
         mask_sample_fraction: fraction of a batch's samples that are masked (paper: 0.5).
+        mask_scope: what a masked sample hides, and from what. "input" (the paper): the patches are hidden
+            from the whole network and every loss applies. "encoder": hidden from the encoder only (the latents
+            must still reconstruct them) while the local decoder sees every occupied patch, so the action is
+            never trained on a scene whose handle is hidden. "reconstruction": as "input", but a masked
+            sample trains the reconstruction only; the action losses average over the unmasked samples.
         patch_occupancy_class_weight, occupancy_class_weight: eq. 1's w at the patch and voxel levels.
         *_loss_weight: weights of the six loss terms (PerAct and the paper: 1 each).
         augment: PerAct's SE(3) augmentation in training.
@@ -110,6 +116,7 @@ class PerAct3DConfig(PreTrainedConfig):
     reconstruction: str = "masked"  # "none" (PerAct) | "full" | "masked"
     mask_ratio: float = 0.8
     mask_sample_fraction: float = 0.5
+    mask_scope: str = "encoder"  # "input" (the paper) | "encoder" (chosen on validation seeds) | "reconstruction"
     # eq. 1's class-imbalance w (weight on occupied, 1 - w on empty), at the two levels of the factorized
     # occupancy p(voxel) = p(patch) p(voxel | patch); defaults = the empty fractions measured on RLBench
     # open-drawer (~11% of patches occupied, ~15% of the voxels of occupied patches): see
@@ -144,6 +151,8 @@ class PerAct3DConfig(PreTrainedConfig):
         super().__post_init__()
         if self.reconstruction not in RECONSTRUCTION_MODES:
             raise ValueError(f"reconstruction must be one of {RECONSTRUCTION_MODES}; got {self.reconstruction!r}")
+        if self.mask_scope not in MASK_SCOPES:
+            raise ValueError(f"mask_scope must be one of {MASK_SCOPES}; got {self.mask_scope!r}")
         if self.voxel_size % self.patch_size:
             raise ValueError(f"voxel_size {self.voxel_size} must be a multiple of patch_size {self.patch_size}")
         if len(self.scene_bounds) != 6:

@@ -42,7 +42,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from lerobot_peract3d.text import TextEncoder
-from lerobot_peract3d.voxelizer import NUM_FEATURES
+from lerobot_peract3d.voxelizer import NUM_FEATURES, OCCUPANCY_CHANNEL
 
 
 @dataclass
@@ -73,6 +73,7 @@ class NetworkConfig:
     local_coarse_channels: int
     local_hidden_dim: int
     local_skip_radius: int
+    mask_scope: str  # "encoder": the local decoder also sees the patches hidden from the encoder
 
     @classmethod
     def from_policy_config(cls, config, rotation_bins: int, proprio_dim: int = 4) -> "NetworkConfig":
@@ -344,7 +345,8 @@ class PerAct3DNetwork(nn.Module):
         d = self.cfg.token_dim
         rows = visible.nonzero().flatten()  # (Nv,) sorted by sample
         s, pid = patch_sample[rows], patch_id[rows]
-        tok = self.patch_embed(patch_features[rows].flatten(1))  # (Nv, d) content of each visible patch
+        seen = patch_features if rows.numel() == patch_features.shape[0] else patch_features[rows]  # no copy if all
+        tok = self.patch_embed(seen.flatten(1))  # (Nv, d) content of each visible patch
         slot, _, n_max = _pack(s, b)
         patches = torch.zeros(b, n_max, d, device=dev, dtype=tok.dtype)  # (B, N, d)
         prop = self.proprio_embed(proprio)[:, None]  # (B, 1, d)
@@ -404,10 +406,18 @@ class PerAct3DNetwork(nn.Module):
 
             return Local(patch_logits=dec.coarse[..., 0], pooled=[], features=query_features)
         ld = self.local_decoder
-        vis = patch_features[enc.rows][..., 3:7].flatten(1)  # (Nv, p^3 * 4) RGB + occupancy, no coordinates
+        # the patches whose content the local decoder sees: those the encoder saw, or every occupied one (all the
+        # rows in training and select_action; `reconstruct` also passes empty rows)
+        rows = enc.rows
+        if self.cfg.mask_scope == "encoder":
+            rows = (patch_features[..., OCCUPANCY_CHANNEL] > 0).any(-1).nonzero().flatten()  # (Nr,) rows holding points
+        content = patch_features[..., 3:7]  # (V, p^3, 4) RGB + occupancy, no coordinates (a view)
+        vis = (content if rows.numel() == content.shape[0] else content[rows]).flatten(1)  # (Nr, p^3 * 4)
         emb = torch.zeros(b, self.num_patches, self.cfg.local_channels, device=dev, dtype=enc.tok.dtype)
-        emb[patch_sample[enc.rows], patch_id[enc.rows]] = ld.content_embed(vis)  # (B, P^3, c)
-        flags = torch.stack([dec.kind >= 2, dec.kind == 1], -1).to(emb.dtype)  # (B, P^3, 2) visible, hidden
+        emb[patch_sample[rows], patch_id[rows]] = ld.content_embed(vis)  # (B, P^3, c)
+        seen = torch.zeros(b, self.num_patches, device=dev, dtype=emb.dtype)
+        seen[patch_sample[rows], patch_id[rows]] = 1.0
+        flags = torch.stack([seen, (dec.kind == 1).to(emb.dtype)], -1)  # (B, P^3, 2) content seen, hidden
         # readout(attn @ vo + out_bias) without building the (B, P^3, d) attention output
         readout = dec.attn @ (dec.vo @ ld.readout.weight.T) + ld.readout(self.dec_out.bias)  # (B, P^3, c)
         patch_logits, feats = ld(emb, readout, flags, enc.cond)  # (B, P^3), (B, P^3, c)

@@ -21,6 +21,7 @@ from torch import Tensor
 
 
 NUM_FEATURES = 10  # mean xyz (3), mean rgb (3), occupancy (1), normalized index coords (3)
+OCCUPANCY_CHANNEL = 6
 
 
 def raster_to_patch_major(ijk: Tensor, grid: int, patch: int) -> Tensor:
@@ -161,8 +162,11 @@ class Voxelizer:
         pid = patch_u % npatch
         base = torch.stack([pid // (m * m), (pid // m) % m, pid % m], -1) * p  # (V, 3) first voxel of each patch
         coords = _normalized_coords(base[:, None, :] + self._offsets.to(dev)[None], g)  # (V, p^3, 3)
-        means = acc[..., :6] / count.clamp(min=1)[..., None]  # (V, p^3, 6), 0 where empty
-        features = torch.cat([means, occ[..., None].to(dt), coords], -1)  # (V, p^3, 10)
+        # (V, p^3, 10) written in place: mean [xyz, rgb] (0 where empty), occupancy, coordinates; one pass each
+        features = torch.empty(v, p3, NUM_FEATURES, device=dev, dtype=dt)
+        torch.div(acc[..., :6], count.clamp(min=1)[..., None], out=features[..., :6])
+        features[..., OCCUPANCY_CHANNEL] = occ
+        features[..., OCCUPANCY_CHANNEL + 1:] = coords
         return VoxelBatch(
             batch_size=b, grid=g, patch=p, patch_sample=patch_u // npatch, patch_id=pid,
             patch_features=features, voxel_occupied=occ, voxel_count=count,

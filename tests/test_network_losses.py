@@ -234,3 +234,45 @@ def test_local_decoder_is_shift_equivariant():
     torch.testing.assert_close(feats_s[shifted], feats[inner], atol=1e-5, rtol=1e-4)
     torch.testing.assert_close(local_s, local, atol=1e-5, rtol=1e-4)
     assert logits[inner].std() > 1e-4  # the object shows in the logits: not a comparison of constants
+
+
+@pytest.mark.parametrize("scope", ["input", "encoder"])
+def test_mask_scope_decides_whether_the_local_decoder_sees_hidden_patches(scope):
+    """A hidden patch's content reaches the translation logits with mask_scope "encoder" only."""
+    torch.manual_seed(0)
+    net = PerAct3DNetwork(tiny_network_config(mask_scope=scope)).eval()
+    vox = Voxelizer((0, 0, 0, 1, 1, 1), 20, 5)(torch.rand(1, 400, 3), torch.rand(1, 400, 3) * 2 - 1)
+    hidden = torch.zeros(1, 64, dtype=torch.bool)
+    hidden[0, vox.patch_id[::2]] = True  # every other occupied patch
+    visible = ~hidden[vox.patch_sample, vox.patch_id]
+    changed = vox.patch_features.clone()
+    changed[~visible, :, 3:7] = torch.rand_like(changed[~visible, :, 3:7])  # other RGB/occupancy where hidden
+    outs = [net(f, vox.patch_sample, vox.patch_id, visible, hidden, torch.zeros(1, 4), ["open the drawer"],
+                offset_patch=torch.tensor([3])).translation_patch for f in (vox.patch_features, changed)]
+    assert torch.equal(outs[0], outs[1]) == (scope == "input")
+
+
+def test_mask_scope_reconstruction_trains_the_action_on_unmasked_samples_only():
+    """With mask_scope "reconstruction" a new gripper target on the masked sample leaves the action losses
+    as they were (the unmasked one's changes them); with "input" both samples count."""
+    batch = to_policy_batch([frame(seed=0), frame(seed=1)])
+    gripper = schema.ACTION_NAMES.index("gripper_open")
+    for scope in ("reconstruction", "input"):
+        policy = tiny_policy(mask_scope=scope, augment=False, reconstruction="masked").train()
+
+        def gripper_loss(b, policy=policy):
+            torch.manual_seed(3)  # the same mask (one of the 2 samples: fraction 0.5) and dropout every call
+            return policy(b)[1]["gripper"]
+
+        base = gripper_loss(batch)
+        unchanged = []
+        for i in range(2):
+            b = {k: v.clone() if torch.is_tensor(v) else v for k, v in batch.items()}
+            b[schema.ACTION_KEY][i, gripper] = 1.0 - b[schema.ACTION_KEY][i, gripper]
+            unchanged.append(gripper_loss(b) == base)
+        assert sum(unchanged) == (1 if scope == "reconstruction" else 0), (scope, unchanged)
+    # a batch of one masked sample: the action terms are an exact 0 and the loss still has a graph
+    policy = tiny_policy(mask_scope="reconstruction", mask_sample_fraction=1.0, reconstruction="masked").train()
+    loss, info = policy(to_policy_batch([frame(seed=0)]))
+    assert info["translation"] == 0.0 and info["rotation"] == 0.0 and info["occupancy"] > 0
+    loss.backward()

@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 
 import draccus
+import pytest
 from safetensors.torch import load_file
 
 from lerobot.configs.train import TrainPipelineConfig
@@ -60,12 +61,39 @@ def test_table1_configs_parse_and_share_hyperparameters():
         assert shared(cfgs[name]) == base, name
     masked = cfgs["masked_reconstruction"].policy
     assert (masked.mask_ratio, masked.mask_sample_fraction) == (0.8, 0.5)  # the paper's masking
+    assert masked.mask_scope == "encoder"  # chosen on the validation seeds (README, Table I)
 
 
-def test_cli_flags_override_the_config_file():
-    cfg = parse(REPO / "configs" / "peract_baseline.json",
-                ["--steps=7", "--policy.reconstruction=full", "--dataset.root=/tmp/elsewhere"])
-    assert cfg.steps == 7 and cfg.policy.reconstruction == "full" and str(cfg.dataset.root) == "/tmp/elsewhere"
+def test_configs_lr_schedule_spans_the_run_and_bad_fields_are_refused():
+    """Our configs through LeRobot's own optimizer and scheduler factories: the lr warms up to optimizer_lr
+    and decays to scheduler_decay_lr at the run's last step; a `--budget`-shortened run (table1) gets the same
+    shape squeezed in. A bad field value stops the parse with its name."""
+    import torch
+
+    for name in CONFIGS:
+        for steps in (None, 250):
+            cfg = parse(REPO / "configs" / f"{name}.json", [f"--steps={steps}"] if steps else [])
+            cfg.validate()  # lerobot-train's step that fills the optimizer and scheduler from the policy's presets
+            p = cfg.policy
+            param = torch.nn.Parameter(torch.zeros(1))
+            opt = cfg.optimizer.build([param])
+            sched = cfg.scheduler.build(opt, cfg.steps)
+            lrs = []
+            for _ in range(cfg.steps):
+                lrs.append(opt.param_groups[0]["lr"])
+                opt.step()
+                sched.step()
+            assert lrs[0] < 0.1 * p.optimizer_lr, name  # warm-up starts at peak / (warm-up steps + 1)
+            assert max(lrs) == pytest.approx(p.optimizer_lr, rel=0.02), name
+            assert lrs[-1] == pytest.approx(p.scheduler_decay_lr, rel=0.05), (name, steps)  # decayed at the end
+    for bad, field in (("--policy.mask_scope=everything", "mask_scope"), ("--policy.decoder=dense", "decoder")):
+        with pytest.raises(Exception) as info:
+            parse(REPO / "configs" / "masked_reconstruction.json", [bad])
+        chain, e = [], info.value  # draccus wraps our ValueError; the root of the chain names the field
+        while e is not None:
+            chain.append(e)
+            e = e.__cause__ or e.__context__
+        assert isinstance(chain[-1], ValueError) and field in str(chain[-1]), chain
 
 
 def _train(*args: str) -> None:
