@@ -48,7 +48,7 @@ def first_failure(steps: list[dict], names: list[str]) -> str | None:
     return None
 
 
-def run_episode(env, policy, pre, post, seed: int) -> dict:
+def run_episode(env, policy, pre, post, seed: int, env_pre) -> dict:
     from lerobot.envs.utils import preprocess_observation
 
     from lerobot_peract3d.sim.demo import record_demo
@@ -61,6 +61,7 @@ def run_episode(env, policy, pre, post, seed: int) -> dict:
     for k in range(env.max_keyframes):
         batch = preprocess_observation(obs)
         batch["task"] = [env.task_description]
+        batch = env_pre(batch)  # the env's processors, as lerobot-eval runs them
         policy.reset()
         with torch.inference_mode():
             action = post(policy.select_action(pre(batch))).numpy().reshape(-1)
@@ -89,6 +90,7 @@ def main(argv=None) -> int:
     from lerobot.policies.factory import make_pre_post_processors
 
     from lerobot_peract3d.modeling_peract3d import PerAct3DPolicy
+    from lerobot_peract3d.sim.env_config import RobosuiteDrawerEnv
     from lerobot_peract3d.sim.keyframe_env import DrawerKeyframeEnv
 
     policy = PerAct3DPolicy.from_pretrained(args.checkpoint)
@@ -99,8 +101,9 @@ def main(argv=None) -> int:
     print("|---|---|---|---|")
     for condition in args.conditions:
         env = DrawerKeyframeEnv(condition=condition, seed_offset=args.seed_offset)
+        env_pre, _ = RobosuiteDrawerEnv(task=condition, seed_offset=args.seed_offset).get_env_processors()
         try:
-            episodes = [run_episode(env, policy, pre, post, args.seed + i) for i in range(args.episodes)]
+            episodes = [run_episode(env, policy, pre, post, args.seed + i, env_pre) for i in range(args.episodes)]
         finally:
             env.close()
         report[condition] = episodes

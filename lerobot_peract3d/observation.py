@@ -3,7 +3,7 @@ calibration (the policy, its benchmarks and the dataset inspector all call `batc
 
 Batch contract (after LeRobot's processors), for every cam in config.cameras:
   schema.rgb_key(cam)         float (B, 3, H, W) in [0, 1] (uint8 is divided by 255)
-  schema.depth_key(cam)       float (B, 1, H, W) metres, or (B, H, W, 1) as the eval env sends it
+  schema.depth_key(cam)       float (B, 1, H, W) metres (the eval env's (B, H, W, 1) goes through its env processor)
   schema.intrinsics_key(cam)  (B, 9) or (B, 3, 3); schema.extrinsics_key(cam) (B, 16) or (B, 4, 4) cam-to-world, OpenCV
   schema.STATE_KEY            (B, 11), layout schema.STATE_SLICES
   "task"                      list[str] (a single str is accepted)
@@ -122,22 +122,20 @@ def batch_to_points(batch: dict, cfg: PerAct3DConfig, device: torch.device | str
 
 
 def _image(x: Tensor, channels: int, key: str) -> Tensor:
-    """Any of (B, C, H, W), (B, H, W, C), (C, H, W), (H, W, C), and (H, W) for depth -> (B, C, H, W).
-    The layout is read from where the size-`channels` dim is."""
+    """(B, C, H, W), or one unbatched (C, H, W) frame -> (B, C, H, W). One layout, the dataset's: the eval env's
+    channel-last depth is made channel-first by its env processor (sim.env_config.DepthChannelFirstStep)."""
     if not isinstance(x, Tensor):
         x = torch.as_tensor(np.asarray(x))
-    if x.dim() == 2 and channels == 1:
-        x = x[None, None]
     if x.dim() == 3:
         x = x[None]
-    if x.dim() != 4:
-        raise ValueError(f"{key} must be (B, {channels}, H, W); got shape {tuple(x.shape)}")
-    if x.shape[1] == channels:
+    if x.dim() == 4 and x.shape[1] == channels:
         return x
-    if x.shape[-1] == channels:
-        return x.permute(0, 3, 1, 2)
-    raise ValueError(f"{key} must have {channels} channel(s) as (B, {channels}, H, W) or (B, H, W, {channels}); "
-                     f"got shape {tuple(x.shape)}")
+    hint = ""
+    if x.dim() == 4 and x.shape[-1] == channels:
+        hint = (" (this is channel-last, as gym envs send images: run the env's processors first, as lerobot-eval "
+                "does: RobosuiteDrawerEnv().get_env_processors())")
+    raise ValueError(f"{key} must be (B, {channels}, H, W), or ({channels}, H, W) for one frame; got shape "
+                     f"{tuple(x.shape)}{hint}")
 
 
 def _maybe_millimetres(depths: list[Tensor]) -> bool:

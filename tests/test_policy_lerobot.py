@@ -80,11 +80,16 @@ def test_train_step_and_select_action(dataset):
     chunk = policy.predict_action_chunk(pre(obs))
     assert chunk.shape == (1, 1, schema.ACTION_DIM)
 
-    # the eval env's layout: depth (B, H, W, 1), calibration (B, 9)
+    # the eval env's layout, depth (B, H, W, 1): refused as it is, read after the env's own processor
+    from lerobot_peract3d.sim.env_config import RobosuiteDrawerEnv
+
     env_obs = dict(pre(obs))
     for cam in schema.CAMERAS:
         env_obs[schema.depth_key(cam)] = env_obs[schema.depth_key(cam)].permute(0, 2, 3, 1)
-    torch.testing.assert_close(policy.select_action(env_obs), policy.select_action(pre(obs)))
+    with pytest.raises(ValueError, match=f"{schema.depth_key(schema.CAMERAS[0])}.*channel-last.*get_env_processors"):
+        policy.select_action(env_obs)
+    env_pre, _ = RobosuiteDrawerEnv().get_env_processors()
+    torch.testing.assert_close(policy.select_action(env_pre(env_obs)), policy.select_action(pre(obs)))
 
 
 def test_save_load_round_trip(dataset, tmp_path):

@@ -8,8 +8,14 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import gymnasium as gym
-from lerobot.configs import FeatureType, PolicyFeature
+import torch
+from lerobot.configs import FeatureType, PipelineFeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
+from lerobot.processor import (
+    ObservationProcessorStep,
+    PolicyProcessorPipeline,
+    ProcessorStepRegistry,
+)
 
 from lerobot_peract3d import schema
 
@@ -45,6 +51,38 @@ def _features_map() -> dict[str, str]:
     return fmap
 
 
+@ProcessorStepRegistry.register("peract3d_depth_channel_first")
+@dataclass
+class DepthChannelFirstStep(ObservationProcessorStep):
+    """The env's depth maps (B, H, W, 1), as gym images are laid out, -> (B, 1, H, W), the dataset's layout: LeRobot's
+    preprocess_observation makes `pixels` channel-first but passes other arrays through as they are. With this
+    step the policy reads one layout, from the dataset and the env alike."""
+
+    def observation(self, observation: dict) -> dict:
+        out = dict(observation)
+        for cam in schema.CAMERAS:
+            key = schema.depth_key(cam)
+            if key not in out:
+                continue
+            d = torch.as_tensor(out[key])
+            if d.dim() == 3:  # one unbatched env
+                d = d[None]
+            if d.dim() != 4 or d.shape[-1] != 1:
+                raise ValueError(f"{key} from the env must be (B, H, W, 1) metres; got shape {tuple(d.shape)}")
+            out[key] = d.permute(0, 3, 1, 2).contiguous()  # (B, 1, H, W)
+        return out
+
+    def transform_features(self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
+                           ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
+        obs = dict(features.get(PipelineFeatureType.OBSERVATION, {}))
+        for cam in schema.CAMERAS:
+            key = schema.depth_key(cam)
+            if key in obs and len(obs[key].shape) == 3:
+                h, w, c = obs[key].shape
+                obs[key] = PolicyFeature(type=obs[key].type, shape=(c, h, w))
+        return {**features, PipelineFeatureType.OBSERVATION: obs}
+
+
 @EnvConfig.register_subclass("robosuite_drawer")
 @dataclass
 class RobosuiteDrawerEnv(EnvConfig):
@@ -65,6 +103,10 @@ class RobosuiteDrawerEnv(EnvConfig):
             raise ValueError(f"--env.task={self.task!r} is not a condition; expected one of {schema.CONDITIONS}")
         if self.drawer != "random" and self.drawer not in schema.DRAWERS:
             raise ValueError(f"--env.drawer={self.drawer!r}; expected 'random' or one of {schema.DRAWERS}")
+
+    def get_env_processors(self):
+        """lerobot-eval runs these around the policy's own processors: depth channel-first before them."""
+        return PolicyProcessorPipeline(steps=[DepthChannelFirstStep()]), PolicyProcessorPipeline(steps=[])
 
     @property
     def gym_kwargs(self) -> dict:
