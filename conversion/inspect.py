@@ -2,6 +2,11 @@
 the workspace bounds, with the next keyframe's gripper pose marked.
 
     python -m conversion.inspect data/open_drawer --episode 0 --frame 40 --out view.png
+    python -m conversion.inspect data/open_drawer --episode 0 --rerun episode0.rrd   # then: rerun episode0.rrd
+
+`--rerun` (the `viz` extra) logs the whole episode for rerun's viewer instead: per frame the fused cloud, every
+camera as its pose and pinhole with its RGB and depth (so the viewer draws the frusta where the cloud came
+from), the gripper now and the next keyframe's grip pose. LeRobot's `lerobot-dataset-viz` shows the images only.
 """
 
 from __future__ import annotations
@@ -12,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from scipy.spatial.transform import Rotation
 
 
 def fused_cloud(item: dict, bounds) -> tuple[np.ndarray, np.ndarray]:
@@ -27,6 +33,45 @@ def fused_cloud(item: dict, bounds) -> tuple[np.ndarray, np.ndarray]:
     return pts[keep].numpy(), cols[keep].clamp(0, 1).numpy()
 
 
+def log_episode_to_rerun(ds, bounds, path: Path, episode: int, stride: int = 1) -> int:
+    """Log every `stride`-th frame of `ds` (one episode) to the .rrd file `path`; returns the frames logged."""
+    try:
+        import rerun as rr
+    except ImportError as e:
+        raise SystemExit("error: --rerun needs rerun-sdk: pip install 'lerobot-policy-peract3d[viz]'") from e
+    from lerobot_peract3d import schema
+    from lerobot_peract3d.geometry import as_matrices
+
+    rec = rr.RecordingStream("peract3d_inspect", recording_id=f"episode_{episode}")
+    rec.save(str(path))
+    rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    lo, hi = np.asarray(bounds[:3]), np.asarray(bounds[3:])
+    rec.log("world/workspace", rr.Boxes3D(centers=[(lo + hi) / 2], sizes=[hi - lo]), static=True)
+    frames = range(0, ds.num_frames, stride)
+    for i in frames:
+        item = ds[i]
+        rec.set_time("frame_index", sequence=int(item["frame_index"]))
+        pts, cols = fused_cloud(item, bounds)
+        rec.log("world/cloud", rr.Points3D(pts, colors=cols, radii=0.002))
+        for cam in schema.CAMERAS:
+            k = as_matrices(item[schema.intrinsics_key(cam)], 3, schema.intrinsics_key(cam))[0].numpy()
+            cam_to_world = as_matrices(item[schema.extrinsics_key(cam)], 4, schema.extrinsics_key(cam))[0].numpy()
+            rgb = (item[schema.rgb_key(cam)].permute(1, 2, 0).clamp(0, 1).numpy() * 255).astype(np.uint8)  # (H, W, 3)
+            depth = item[schema.depth_key(cam)].reshape(rgb.shape[:2]).numpy()  # (H, W) metres
+            rec.log(f"world/{cam}", rr.Transform3D(translation=cam_to_world[:3, 3], mat3x3=cam_to_world[:3, :3]))
+            rec.log(f"world/{cam}/image", rr.Pinhole(image_from_camera=k, width=rgb.shape[1], height=rgb.shape[0],
+                                                     camera_xyz=rr.ViewCoordinates.RDF))  # OpenCV axes
+            rec.log(f"world/{cam}/image/rgb", rr.Image(rgb))
+            rec.log(f"world/{cam}/image/depth", rr.DepthImage(depth, meter=1.0))
+        action, state = item[schema.ACTION_KEY].numpy(), item[schema.STATE_KEY].numpy()
+        axes = Rotation.from_quat(action[3:7]).as_matrix().T * 0.08  # (3, 3) rows: the grip frame's x, y, z
+        rec.log("world/next_keyframe", rr.Arrows3D(origins=np.repeat(action[None, :3], 3, 0), vectors=axes,
+                                                    colors=[(255, 0, 0), (0, 255, 0), (0, 0, 255)]))
+        rec.log("world/gripper_now", rr.Points3D(state[None, :3], colors=[(255, 165, 0)], radii=0.01))
+    rec.flush()
+    return len(frames)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m conversion.inspect", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -34,13 +79,15 @@ def main(argv=None) -> int:
     ap.add_argument("--episode", type=int, default=0)
     ap.add_argument("--frame", type=int, default=0, help="frame index within the episode")
     ap.add_argument("--out", type=Path, default=Path("view.png"))
+    ap.add_argument("--rerun", type=Path, default=None, metavar="FILE.rrd",
+                    help="log the whole episode for rerun's viewer (fused cloud, camera poses) instead of a picture")
+    ap.add_argument("--stride", type=int, default=1, help="with --rerun: log every this many frames")
     args = ap.parse_args(argv)
 
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from scipy.spatial.transform import Rotation
 
     from conversion.reader import SchemaError, dataset_metadata, open_dataset
 
@@ -53,6 +100,11 @@ def main(argv=None) -> int:
     except SchemaError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    if args.rerun is not None:
+        n = log_episode_to_rerun(ds, dataset_metadata(args.root)["workspace_bounds"], args.rerun, args.episode,
+                                 max(1, args.stride))
+        print(f"wrote {args.rerun} ({n} frames of episode {args.episode}): rerun {args.rerun}")
+        return 0
     if not 0 <= args.frame < ds.num_frames:
         print(f"error: episode {args.episode} has {ds.num_frames} frames; --frame {args.frame} is out of range",
               file=sys.stderr)

@@ -246,6 +246,44 @@ def test_inspect_draws_the_fused_cloud(recorded, tmp_path):
     assert inspect.main([str(recorded), "--episode", "0", "--frame", "99999", "--out", str(out)]) == 2
 
 
+def test_inspect_logs_the_fused_cloud_and_camera_poses_for_rerun(recorded, tmp_path):
+    """The .rrd read back: per logged frame, the fused cloud (as many points as the policy's reader keeps) and
+    every camera's pose and pinhole equal to the frame's calibration."""
+    import rerun as rr
+
+    from conversion import inspect
+    from conversion.reader import dataset_metadata, open_dataset
+
+    out = tmp_path / "episode.rrd"
+    assert inspect.main([str(recorded), "--episode", "0", "--rerun", str(out), "--stride", "40"]) == 0
+    ds = open_dataset(RECORDED_REPO, root=recorded, episodes=[0])
+    bounds = dataset_metadata(recorded)["workspace_bounds"]
+    logged = {}  # entity path -> record batches, in logging order
+    for chunk in rr.experimental.RrdReader(out).store().stream().to_chunks():
+        logged.setdefault(str(chunk.entity_path), []).append(chunk.to_record_batch())
+
+    def rows(path: str, column: str) -> list:
+        return [r for b in logged[path] for r in b.column(column).to_pylist()]
+
+    frames = list(range(0, ds.num_frames, 40))
+    assert len(frames) >= 2
+    clouds = rows("/world/cloud", "Points3D:positions")
+    assert len(clouds) == len(frames)
+    lo, hi = np.array(bounds[:3]), np.array(bounds[3:])
+    for i, cloud in zip(frames, clouds):
+        pts = np.asarray(cloud)
+        assert len(pts) == len(inspect.fused_cloud(ds[i], bounds)[0]) > 1000
+        assert ((pts >= lo - 1e-6) & (pts <= hi + 1e-6)).all()
+    item = ds[frames[-1]]
+    for cam in schema.CAMERAS:
+        T = item[schema.extrinsics_key(cam)].reshape(4, 4).numpy()
+        K = item[schema.intrinsics_key(cam)].reshape(3, 3).numpy()
+        translation = np.asarray(rows(f"/world/{cam}", "Transform3D:translation")[-1]).reshape(3)
+        np.testing.assert_allclose(translation, T[:3, 3], atol=1e-5)
+        pinhole = np.asarray(rows(f"/world/{cam}/image", "Pinhole:image_from_camera")[-1]).reshape(3, 3).T
+        np.testing.assert_allclose(pinhole, K, atol=1e-4)  # rerun stores the matrix column-major
+
+
 @pytest.mark.parametrize("damage", ["truncated data file", "episode count ahead of the metadata", "deleted data file"])
 def test_resume_refuses_an_inconsistent_dataset_and_overwrites_nothing(recorded, tmp_path, capsys, damage):
     """The states an interrupted write (or a user) leaves: --resume refuses, names the problem, writes nothing;
