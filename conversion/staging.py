@@ -99,7 +99,12 @@ def _finish_commit(root: Path) -> None:
         shutil.rmtree(stage / name, ignore_errors=True)
     shutil.rmtree(previous, ignore_errors=True)
     journal.unlink()
-    shutil.rmtree(stage, ignore_errors=True) if not any(stage.iterdir()) else None
+    _remove_if_empty(stage)
+
+
+def _remove_if_empty(folder: Path) -> None:
+    if folder.is_dir() and not any(folder.iterdir()):
+        folder.rmdir()
 
 
 def recover_if_idle(root: Path, repo_id: str) -> list[str]:
@@ -129,6 +134,5 @@ def recover(root: Path, repo_id: str) -> list[str]:
     n = commit_staged(root, repo_id) if stage.is_dir() else 0
     if n:
         done.append(f"committed {n} finished episode(s) that were staged")
-    if stage.is_dir() and not any(stage.iterdir()):
-        stage.rmdir()
+    _remove_if_empty(stage)
     return done

@@ -21,8 +21,6 @@ from torch import Tensor
 from lerobot_peract3d import schema
 from lerobot_peract3d.gripper_symmetry import canonical_grasp
 
-_QUAT_NORM_TOLERANCE = 0.1  # |q| outside [0.9, 1.1] is a bug upstream, not rounding
-
 
 @dataclass
 class ActionTargets:
@@ -64,7 +62,7 @@ class ActionCodec:
         if bad.any():
             raise ValueError(f"action has NaN/inf values in rows {bad.nonzero().flatten().tolist()}")
         norm = action[:, 3:7].norm(dim=-1)
-        bad = (norm - 1).abs() > _QUAT_NORM_TOLERANCE
+        bad = (norm - 1).abs() > schema.QUAT_NORM_TOLERANCE
         if bad.any():
             raise ValueError(f"action quaternion (qx, qy, qz, qw) is not unit length in rows "
                              f"{bad.nonzero().flatten().tolist()}: norms {norm[bad].tolist()}")

@@ -89,6 +89,9 @@ STATE_SLICES = {"eef_pos": slice(0, 3), "eef_quat": slice(3, 7), "gripper_open":
 # The keyframe action: absolute world-frame grip-site pose of the next keyframe.
 ACTION_NAMES: tuple[str, ...] = ("x", "y", "z", "qx", "qy", "qz", "qw", "gripper_open", "ignore_collision")
 ACTION_DIM = len(ACTION_NAMES)
+# a keyframe quaternion whose norm is off 1 by more than this is a bug upstream (a wrong layout, a zero), not
+# rounding: the codec and the eval env refuse it rather than normalize it into some rotation
+QUAT_NORM_TOLERANCE = 0.1
 CONTROLLER_NAMES: tuple[str, ...] = ("dx", "dy", "dz", "dax", "day", "daz", "gripper")  # robosuite OSC delta
 
 # Eval episodes use seeds from here on; the recorder refuses them, so eval and training episodes never coincide.

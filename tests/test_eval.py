@@ -2,6 +2,7 @@
 
 import json
 import os
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -84,13 +85,21 @@ def test_two_process_training_on_cpu(recorded_dataset, tmp_path):
     """
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
     out = tmp_path / "ddp"
+    with socket.socket() as sock:  # a free rendezvous port, not the default 29500 another run may hold
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
     cmd = [str(BIN / "accelerate"), "launch", "--multi_gpu", "--num_processes", "2", "--num_machines", "1",
+           "--main_process_port", str(port),
            "--mixed_precision", "no", "--dynamo_backend", "no", "-m", "lerobot.scripts.lerobot_train",
            "--policy.type=peract3d", *TINY_CLI, f"--dataset.repo_id={RECORDED_REPO}",
            f"--dataset.root={recorded_dataset}", "--dataset.depth_output_unit=m", "--policy.device=cpu",
            "--policy.push_to_hub=false", "--wandb.enable=false", "--steps=3", "--batch_size=2", "--num_workers=0",
            "--log_freq=1", "--save_freq=3", f"--output_dir={out}"]
-    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    try:  # ~30 s normally; on a hang, fail with what the ranks printed
+        r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    except subprocess.TimeoutExpired as e:
+        printed = "".join(x.decode() if isinstance(x, bytes) else (x or "") for x in (e.stdout, e.stderr))
+        pytest.fail(f"two-rank training did not finish in 300 s; its output ends:\n{printed[-4000:]}")
     log = r.stdout + r.stderr
     assert r.returncode == 0, log[-4000:]
     assert "Effective batch size: 2 x 2 = 4" in log

@@ -124,11 +124,12 @@ def test_bad_keyframe_actions():
     good = np.array([0.0, 0.0, 1.0, 0, 0, 0, 1, 1, 0], float)
     with pytest.raises(ValueError, match="non-finite values in \\['y'\\]"):
         check_action(np.where(np.arange(9) == 1, np.nan, good))
-    with pytest.raises(ValueError, match="norm"):
-        check_action(np.r_[good[:3], [0, 0, 0, 0.01], good[7:]])
+    for qw in (0.01, 2.0):  # a zero or a doubled quaternion is a bug upstream, refused as the codec does
+        with pytest.raises(ValueError, match="norm"):
+            check_action(np.r_[good[:3], [0, 0, 0, qw], good[7:]])
     with pytest.raises(ValueError, match="9 values"):
         check_action(good[:7])
-    pos, rot, _ = check_action(np.r_[[5.0, -5.0, 0.0], [0, 0, 0, 2.0], good[7:]])
+    pos, rot, _ = check_action(np.r_[[5.0, -5.0, 0.0], [0, 0, 0, 1.05], good[7:]])  # rounding: normalized
     lo, hi = np.array(schema.WORKSPACE_BOUNDS[:3]), np.array(schema.WORKSPACE_BOUNDS[3:])
     assert np.all(pos >= lo) and np.all(pos <= hi) and np.isclose(np.linalg.norm(rot.as_quat()), 1)
 

@@ -5,7 +5,7 @@ pose. The arm reaches it through the OSC controller along a straight, slerped pa
 the gripper is set, then the cameras render the next observation.
 
 Input handling (documented, never a crash inside MuJoCo): a non-finite action or a quaternion whose norm is
-not within [0.5, 2] raises ValueError; other quaternions are normalized; positions outside the workspace
+off 1 by more than `schema.QUAT_NORM_TOLERANCE` raises ValueError; other quaternions are normalized; positions outside the workspace
 bounds are clamped to them; gripper_open and ignore_collision are thresholded at 0.5; of a grasp and its
 half-turn mirror about the approach axis (the same grasp for the parallel gripper), the nearer is reached. ignore_collision is
 accepted for PerAct compatibility: the straight-line path does not plan around obstacles, so it has no effect.
@@ -36,8 +36,9 @@ def check_action(action) -> tuple[np.ndarray, Rotation, bool]:
         raise ValueError(f"keyframe action has non-finite values in {bad}")
     quat = a[3:7]
     norm = float(np.linalg.norm(quat))
-    if not 0.5 <= norm <= 2.0:
-        raise ValueError(f"keyframe action quaternion (qx, qy, qz, qw)={quat.tolist()} has norm {norm:.3g}; expected ~1")
+    if abs(norm - 1.0) > schema.QUAT_NORM_TOLERANCE:
+        raise ValueError(f"keyframe action quaternion (qx, qy, qz, qw)={quat.tolist()} has norm {norm:.3g}; expected "
+                         f"1 +- {schema.QUAT_NORM_TOLERANCE}")
     lo, hi = np.array(schema.WORKSPACE_BOUNDS[:3]), np.array(schema.WORKSPACE_BOUNDS[3:])
     return np.clip(a[:3], lo, hi), Rotation.from_quat(quat / norm), bool(a[7] >= 0.5)
 

@@ -24,6 +24,9 @@ from lerobot_peract3d.sim.cameras import CameraFrame, add_static_cameras, render
 
 SUCCESS_OPENING_M = 0.15  # a drawer counts as open once its slide joint is past 15 cm
 TABLE_TOP_Z = 0.8
+# the table, (x depth, y width, z thickness) in metres: deep enough for the cabinet at its farthest x, wide
+# enough for it at any yaw in CABINET_YAW_RANGE_DEG
+TABLE_SIZE_M = (0.8, 1.2, 0.05)
 # Cabinet placement, drawn per episode: centre (x, y) ranges and yaw about world z (0: the drawers face the robot).
 CABINET_X_RANGE = (0.28, 0.36)
 CABINET_Y_RANGE = (-0.10, 0.10)
@@ -93,9 +96,8 @@ class CabinetWorld(ManipulationEnv):
     def _load_model(self):
         super()._load_model()
         robot = self.robots[0]
-        table_size = (0.8, 1.2, 0.05)
-        robot.robot_model.set_base_xpos(robot.robot_model.base_xpos_offset["table"](table_size[0]))
-        arena = TableArena(table_full_size=table_size, table_offset=(0.0, 0.0, TABLE_TOP_Z))
+        robot.robot_model.set_base_xpos(robot.robot_model.base_xpos_offset["table"](TABLE_SIZE_M[0]))
+        arena = TableArena(table_full_size=TABLE_SIZE_M, table_offset=(0.0, 0.0, TABLE_TOP_Z))
         arena.set_origin([0, 0, 0])
         add_static_cameras(arena)
         xml_path = write_cabinet_xml(self.episode.cabinet)
