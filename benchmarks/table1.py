@@ -8,7 +8,8 @@
 2. trains each row with its `configs/` file (same seed and budget): PerAct (no reconstruction), full and masked
    reconstruction; `--budget` scales the configs' steps;
 3. picks each row's checkpoint as the paper did, by success on the *training* episodes (the recorded seeds,
-   replayed with `--env.seed_offset=0`), the later checkpoint on ties;
+   replayed with `--env.seed_offset=0`), the later checkpoint on ties; reports (and does not use) the one the
+   validation seeds would pick: closed-loop success on their poses, then their demos' offline keyframe error;
 4. evaluates the chosen checkpoint on every condition with `lerobot-eval` on fixed eval seeds (from 100000 on),
    at least 25 episodes per cell at budget 1, and prints a Markdown table laid out like the paper's with each
    cell's Wilson 95% interval and the paper's figure beside it; writes table1.json and table1.png.
@@ -130,17 +131,24 @@ def main(argv=None) -> int:
         best_success, best_step, best = max(scored)
         print(f"{row}: checkpoint step {best_step} chosen, {best_success}/{select_episodes} on training episodes "
               f"(of {[(s, n) for n, s, _ in scored]})", flush=True)
-        # reported, not used: the checkpoint the validation demos (offline keyframe errors) would pick
+        # reported, not used: the checkpoint the validation seeds would pick, by closed-loop success on their
+        # cabinet poses (as many episodes as the selection), then by the offline keyframe error on their demos
+        with ThreadPoolExecutor(workers) as pool:
+            val_runs = [pool.submit(evaluate, ckpt / "pretrained_model", "open_drawer", select_episodes,
+                                    out / stem / f"validation_success_{ckpt.name}", seed=VALIDATION_SEED,
+                                    seed_offset=0, threads=threads) for _, _, ckpt in scored]
         validation = {}
-        for _, n, ckpt in scored:
+        for (_, n, ckpt), val_run in zip(scored, val_runs):
             js = out / stem / f"validation_{ckpt.name}.json"
             if not js.is_file():
                 run([sys.executable, "-m", "benchmarks.generalization", "--checkpoint", str(ckpt / "pretrained_model"),
                      "--json", str(js)], js.with_suffix(".log"), threads)
-            validation[n] = json.loads(js.read_text())["all"]
-        val_pick = min(validation, key=lambda n: (validation[n]["position_cm_median"], -n))
-        print(f"{row}: the validation demos would pick step {val_pick} "
-              f"({', '.join(f'{n}: {v['position_cm_median']:.1f} cm' for n, v in validation.items())})", flush=True)
+            validation[n] = {**json.loads(js.read_text())["all"], "successes": sum(val_run.result()),
+                             "episodes": select_episodes}
+        val_pick = max(validation, key=lambda n: (validation[n]["successes"], -validation[n]["position_cm_median"], n))
+        print(f"{row}: the validation seeds would pick step {val_pick} ("
+              + ", ".join(f"{n}: {v['successes']}/{v['episodes']}, {v['position_cm_median']:.1f} cm"
+                          for n, v in validation.items()) + ")", flush=True)
         cells = {}
         with ThreadPoolExecutor(workers) as pool:  # each lerobot-eval is its own process
             runs = {c: pool.submit(evaluate, best / "pretrained_model", c, eval_episodes, out / stem / f"eval_{c}",

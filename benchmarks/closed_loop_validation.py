@@ -1,0 +1,66 @@
+"""Closed-loop success on the validation seeds: the measure to choose designs on, never the evaluation seeds.
+
+    python -m benchmarks.closed_loop_validation CHECKPOINT [CHECKPOINT ...] --episodes 10
+
+Runs `lerobot-eval` on each checkpoint for every condition, on the validation demos' seeds (from 1000, with
+`--env.seed_offset=0`): the cabinet poses of `data/validation_keyframes`, which are neither training seeds
+(0-9) nor Table I's evaluation seeds (from 101000). The offline keyframe errors of `benchmarks.generalization`
+are cheaper, but a closed-loop episode also scores the states the policy's own errors lead to. Prints one row
+per checkpoint (success % per condition, its Wilson 95% interval, the average); `--json` writes them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+from benchmarks.generalization import VALIDATION_SEED
+from benchmarks.table1 import evaluate, wilson
+from lerobot_peract3d.schema import CONDITIONS
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.closed_loop_validation", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("checkpoints", nargs="+", type=Path, help="pretrained_model folders")
+    ap.add_argument("--episodes", type=int, default=10, help="episodes per condition (validation seeds from 1000)")
+    ap.add_argument("--conditions", nargs="+", default=list(CONDITIONS), choices=list(CONDITIONS))
+    ap.add_argument("--jobs", type=int, default=2, help="lerobot-eval processes at once, one thread each")
+    ap.add_argument("--out", type=Path, default=Path("outputs/closed_loop_validation"))
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args(argv)
+    if args.episodes > 20:
+        print(f"note: seeds past {VALIDATION_SEED + 19} have no recorded validation demo (still not eval seeds)")
+    # .../<run>/train/checkpoints/<step>/pretrained_model -> "<i>_<run>_<step>"
+    names = [f"{i}_{c.parts[-5]}_{c.parts[-2]}" if len(c.parts) >= 5 else f"{i}_{c.name}"
+             for i, c in enumerate(args.checkpoints)]
+    with ThreadPoolExecutor(args.jobs) as pool:
+        runs = {(n, c): pool.submit(evaluate, ckpt, c, args.episodes, args.out / n / c, seed=VALIDATION_SEED,
+                                    seed_offset=0, threads=1)
+                for n, ckpt in zip(names, args.checkpoints) for c in args.conditions}
+    results = {}
+    for n, ckpt in zip(names, args.checkpoints):
+        cells = {}
+        for c in args.conditions:
+            ok = runs[(n, c)].result()
+            cells[c] = {"successes": sum(ok), "episodes": len(ok), "pc_success": 100 * sum(ok) / len(ok),
+                        "wilson95": [round(x, 1) for x in wilson(sum(ok), len(ok))]}
+        avg = sum(v["pc_success"] for v in cells.values()) / len(cells)
+        results[str(ckpt)] = {"cells": cells, "average": avg}
+    header = "| checkpoint | " + " | ".join(args.conditions) + " | average |"
+    print(header + "\n|" + "---|" * (len(args.conditions) + 2))
+    for ckpt, r in results.items():
+        row = " | ".join(f"{v['pc_success']:.0f} [{v['wilson95'][0]:.0f}-{v['wilson95'][1]:.0f}]"
+                         for v in r["cells"].values())
+        print(f"| {ckpt} | {row} | {r['average']:.1f} |")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({"episodes": args.episodes, "seed": VALIDATION_SEED, "results": results},
+                                        indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
