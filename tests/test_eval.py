@@ -54,6 +54,20 @@ def test_train_with_in_training_eval_then_lerobot_eval(recorded_dataset, tmp_pat
     successes = info["per_task"][0]["metrics"]["successes"]  # our env's per-episode verdict, aggregated by LeRobot
     assert len(successes) == 1 and info["overall"]["pc_success"] == 100.0 * bool(successes[0])
 
+    # the closed-loop validation tool on the same checkpoint: lerobot-eval on the validation seeds' poses
+    from benchmarks import closed_loop_validation
+    from benchmarks.generalization import VALIDATION_SEED
+
+    val = tmp_path / "validation"
+    ckpt = out / "checkpoints" / "last" / "pretrained_model"
+    assert closed_loop_validation.main([str(ckpt), "--episodes", "1", "--conditions", "open_drawer", "--out",
+                                        str(val), "--json", str(val / "results.json")]) == 0
+    result = json.loads((val / "results.json").read_text())
+    (cell,) = result["results"][str(ckpt)]["cells"].values()
+    assert cell["episodes"] == 1 and result["seed"] == VALIDATION_SEED
+    log = next(val.glob("*/open_drawer.log")).read_text()
+    assert f"'seed': {VALIDATION_SEED}," in log and "'seed_offset': 0," in log  # lerobot-eval's config: not eval seeds
+
 
 @pytest.mark.slow
 def test_seed_offset_replays_training_episodes_and_eval_seeds_are_apart():
