@@ -169,16 +169,23 @@ class PerAct3DPolicy(PreTrainedPolicy):
         out = self._run_network(vox, hidden, proprio, tasks, offset_patch=target_patch, recon=recon)
 
         # the samples the action losses average over: all, or the unmasked ones (mask_scope "reconstruction")
-        act, scale = torch.ones(vox.batch_size, dtype=torch.bool, device=points.device), 1.0
+        def pick(t: Tensor) -> Tensor:
+            return t
+
+        scale = 1.0
         if hidden is not None and cfg.mask_scope == "reconstruction":
-            act = ~hidden.any(-1)  # (B,)
-            if not act.any():  # every sample masked (batch 1): the action losses are an exact 0 with a graph
-                act, scale = torch.ones_like(act), 0.0
-        terms = {"translation": translation_loss(out.translation_patch[act], out.translation_offset[act],
-                                                 target_patch[act], target_offset[act])}
-        terms.update(action_losses(out.rotation[act], out.gripper[act], out.collision[act], tg.rotation[act],
-                                   tg.gripper[act], tg.collision[act]))
-        terms = {k: v * scale for k, v in terms.items()}
+            unmasked = ~hidden.any(-1)  # (B,)
+            if unmasked.any():
+                def pick(t: Tensor) -> Tensor:
+                    return t[unmasked]
+            else:  # every sample masked (batch 1): the action losses are an exact 0 with a graph
+                scale = 0.0
+        terms = {"translation": translation_loss(pick(out.translation_patch), pick(out.translation_offset),
+                                                 pick(target_patch), pick(target_offset))}
+        terms.update(action_losses(pick(out.rotation), pick(out.gripper), pick(out.collision), pick(tg.rotation),
+                                   pick(tg.gripper), pick(tg.collision)))
+        if scale != 1.0:
+            terms = {k: v * scale for k, v in terms.items()}
         if recon:
             w = cfg.occupancy_class_weight
             terms["occupancy"] = occupancy_loss(out.occupancy_patch, vox.patch_occupied, out.occupancy_voxel,
