@@ -29,7 +29,9 @@ from conversion.reader import (
     frame_selection,
     recorded_seeds,
 )
-from conversion.staging import LockedError, commit_staged, fault_point, recover, root_lock, staging_dir
+from conversion.staging import (
+    LockedError, commit_staged, fault_point, recover, root_lock, scratch_datasets_cache, staging_dir,
+)
 from lerobot_peract3d import schema
 from lerobot_peract3d.keyframes import next_keyframe_index
 
@@ -237,7 +239,7 @@ def write_episode(args: argparse.Namespace, demo, index: int) -> int:
 def record(args: argparse.Namespace) -> dict:
     check_args(args)
     try:
-        with root_lock(args.root):
+        with root_lock(args.root), scratch_datasets_cache():
             for line in recover(args.root, args.repo_id):
                 print(f"recovered {args.root}: {line}", file=sys.stderr)
             if args.resume:

@@ -24,6 +24,25 @@ KILL_AT_ENV = "PERACT3D_RECORD_KILL_AT"  # fault injection for the write-path te
 COMMIT_JOURNAL = "commit.json"
 
 
+@contextmanager
+def scratch_datasets_cache():
+    """Keeps the Arrow copies of this process's dataset loads in a temporary folder, removed on exit. Writing an
+    episode, and each merge of the staged episodes into the root (LeRobot's aggregate reads the whole growing
+    destination), makes one in HF datasets' cache that is never read again: 1.6 GB in ~/.cache for 40 recorded
+    episodes, measured."""
+    import tempfile
+
+    import datasets
+
+    previous = datasets.config.HF_DATASETS_CACHE
+    with tempfile.TemporaryDirectory(prefix="peract3d-record-datasets-cache-") as scratch:
+        datasets.config.HF_DATASETS_CACHE = Path(scratch)
+        try:
+            yield
+        finally:
+            datasets.config.HF_DATASETS_CACHE = previous
+
+
 class LockedError(RuntimeError):
     """Another writer holds the dataset's lock."""
 

@@ -1,6 +1,8 @@
 """Shared fixtures: one real robosuite cabinet world per test session (building one costs ~2 s)."""
 
 import os
+import shutil
+import tempfile
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -38,6 +40,26 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if SLOW_FIXTURES & set(getattr(item, "fixturenames", ())):
             item.add_marker(pytest.mark.slow)
+
+
+def pytest_configure(config):
+    """Each LeRobotDataset load converts its parquet files to an Arrow copy in HF datasets' cache (up to 0.2 GB
+    for a recorded test dataset). Kept in ~/.cache, a full run left ~6 GB there and filled a CI disk. The tests
+    keep them in a temporary folder instead: per test (below), and for session fixtures in one removed at exit."""
+    session_cache = tempfile.mkdtemp(prefix="peract3d-test-datasets-cache-")
+    config.add_cleanup(lambda: shutil.rmtree(session_cache, ignore_errors=True))
+    os.environ["HF_DATASETS_CACHE"] = session_cache  # before `datasets` is first imported, which reads it
+
+
+@pytest.fixture(autouse=True)
+def _datasets_cache_in_tmp_path(tmp_path, monkeypatch):
+    """A test's Arrow copies go to its tmp_path, which pytest deletes once it passes (tmp_path_retention_policy =
+    "failed"); the variable reaches CLI subprocesses too."""
+    import datasets
+
+    cache = tmp_path / "hf_datasets_cache"
+    monkeypatch.setenv("HF_DATASETS_CACHE", str(cache))
+    monkeypatch.setattr(datasets.config, "HF_DATASETS_CACHE", cache)
 
 
 @pytest.fixture(autouse=True)

@@ -352,9 +352,14 @@ def test_kill_at_every_stage_of_the_write_loses_no_finished_episode(recorded, tm
 @pytest.mark.slow
 def test_ten_episodes_pack_into_lerobots_files(tmp_path):
     """10 episodes -> as many files as LeRobot's own writer makes for them in one go (one data file and one
-    episodes file below 100 MB), not one pair per episode."""
+    episodes file below 100 MB), not one pair per episode; and no Arrow copy of the episodes and merges is left in
+    HF datasets' cache (the recorder's loads use a scratch cache)."""
+    import datasets
+
+    cache = Path(datasets.config.HF_DATASETS_CACHE)
     root = tmp_path / "ds"
     assert record.main(_args(root, "--episodes", "10", "--seed", "20", "--frames", "keyframes", "--every", "50")) == 0
+    assert Path(datasets.config.HF_DATASETS_CACHE) == cache and not list(cache.rglob("*.arrow"))
     assert len(list((root / "data").rglob("*.parquet"))) == 1
     assert len(list((root / "meta" / "episodes").rglob("*.parquet"))) == 1
     assert open_dataset(REPO, root).meta.total_episodes == 10
