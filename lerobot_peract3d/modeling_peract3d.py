@@ -28,7 +28,7 @@ from lerobot_peract3d.masking import random_patch_mask
 from lerobot_peract3d.network import NetworkConfig, PerAct3DNetwork
 from lerobot_peract3d.observation import batch_to_points
 from lerobot_peract3d.voxelizer import (
-    NUM_FEATURES, Voxelizer, VoxelBatch, patch_major_to_ijk, raster_to_patch_major,
+    STORED_FEATURES, Voxelizer, VoxelBatch, patch_major_to_ijk, raster_to_patch_major,
 )
 
 @dataclass
@@ -129,7 +129,7 @@ class PerAct3DPolicy(PreTrainedPolicy):
         if hidden is not None and hidden.shape != (b, n):
             raise ValueError(f"hidden must be (B={b}, P^3={n}) bool; got {tuple(hidden.shape)}")
         # one row per patch (empty ones too), in the same (sample, patch) order as the voxelizer's rows
-        feats = torch.zeros(b * n, p3, NUM_FEATURES, device=dev, dtype=vox.patch_features.dtype)
+        feats = torch.zeros(b * n, p3, STORED_FEATURES, device=dev, dtype=vox.patch_features.dtype)
         feats[vox.patch_sample * n + vox.patch_id] = vox.patch_features
         sample = torch.arange(b, device=dev).repeat_interleave(n)
         pid = torch.arange(n, device=dev).repeat(b)

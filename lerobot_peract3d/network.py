@@ -42,7 +42,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from lerobot_peract3d.text import TextEncoder
-from lerobot_peract3d.voxelizer import NUM_FEATURES, OCCUPANCY_CHANNEL
+from lerobot_peract3d.voxelizer import NUM_FEATURES, OCCUPANCY_CHANNEL, STORED_FEATURES, voxel_coordinates
 
 
 @dataclass
@@ -285,6 +285,9 @@ class PerAct3DNetwork(nn.Module):
         cond_dim = 2 * dl + 2 * d
         # encode
         self.patch_embed = nn.Linear(p3 * NUM_FEATURES, d)  # == PerAct's 5^3 stride-5 conv on one patch
+        in_patch, patch_shift = voxel_coordinates(cfg.grid, cfg.patch)  # (p^3, 3), (P^3, 3); not saved
+        self.register_buffer("voxel_in_patch", in_patch, persistent=False)
+        self.register_buffer("patch_shift", patch_shift, persistent=False)
         self.patch_pos = nn.Parameter(torch.randn(self.num_patches, d) * 0.02)  # (P^3, d)
         self.proprio_embed = nn.Linear(cfg.proprio_dim, d)
         self.text = TextEncoder(d, cfg.text_vocab_size, cfg.text_max_len)
@@ -327,7 +330,7 @@ class PerAct3DNetwork(nn.Module):
                 hidden: Tensor | None, proprio: Tensor, texts: list[str], *, offset_patch: Tensor | None = None,
                 top_patches: int | None = None, occupancy: bool = False,
                 recon_rows: Tensor | None = None) -> NetworkOutput:
-        """patch_features (V, p^3, 10), patch_sample/patch_id/visible (V,), hidden (B, P^3) bool or None,
+        """patch_features (V, p^3, 7), patch_sample/patch_id/visible (V,), hidden (B, P^3) bool or None,
         proprio (B, 4), texts: B strings.
         offset_patch (B,): the one patch per sample to compute translation offsets at (training: the target's);
         None computes them at the `top_patches` most likely patches (None: at every patch). occupancy: also
@@ -346,7 +349,7 @@ class PerAct3DNetwork(nn.Module):
         rows = visible.nonzero().flatten()  # (Nv,) sorted by sample
         s, pid = patch_sample[rows], patch_id[rows]
         seen = patch_features if rows.numel() == patch_features.shape[0] else patch_features[rows]  # no copy if all
-        tok = self.patch_embed(seen.flatten(1))  # (Nv, d) content of each visible patch
+        tok = self.embed_patches(seen, pid)  # (Nv, d) content of each visible patch
         slot, _, n_max = _pack(s, b)
         patches = torch.zeros(b, n_max, d, device=dev, dtype=tok.dtype)  # (B, N, d)
         prop = self.proprio_embed(proprio)[:, None]  # (B, 1, d)
@@ -364,6 +367,16 @@ class PerAct3DNetwork(nn.Module):
         lang_pool = (lang * lang_mask[..., None]).sum(1) / lang_mask.sum(1, keepdim=True).clamp(min=1)  # (B, d)
         cond = torch.cat([z.mean(1), z.amax(1), prop[:, 0], lang_pool], -1)  # (B, 2 dl + 2 d)
         return Encoded(z=z, tok=tok, rows=rows, prop=prop, cond=cond)
+
+    def embed_patches(self, features: Tensor, patch_id: Tensor) -> Tensor:
+        """features (N, p^3, 7), patch_id (N,) -> (N, d): `patch_embed` of all 10 of PerAct's channels. The index
+        coordinates are affine in the patch's position, so their term is W_c . in_patch + (sum_v W_c) . shift:
+        exact, and 30% less of the embedding's matmul and of the voxelizer's writes."""
+        w = self.patch_embed.weight.view(-1, self.cfg.patch**3, NUM_FEATURES)  # (d, p^3, 10)
+        w_stored, w_coord = w[..., :STORED_FEATURES], w[..., STORED_FEATURES:]  # (d, p^3, 7), (d, p^3, 3)
+        tok = F.linear(features.flatten(1), w_stored.reshape(w.shape[0], -1), self.patch_embed.bias)  # (N, d)
+        coord_bias = torch.einsum("dvc,vc->d", w_coord, self.voxel_in_patch)  # (d,)
+        return tok + F.linear(self.patch_shift[patch_id], w_coord.sum(1), coord_bias)
 
     def decode(self, enc: Encoded, patch_sample: Tensor, patch_id: Tensor, hidden: Tensor | None) -> Decoded:
         """Every patch's query attends to the latents; coarse logits of every patch.

@@ -7,7 +7,10 @@ The network then cuts the grid into 5^3 patches. Two choices keep this cheap on 
 - voxel ids are *patch-major* (id = patch * p^3 + offset inside the patch), so a (B, P^3, p^3) view of any
   per-voxel tensor is already the patch layout: no 100^3 permute is ever done;
 - only occupied patches are materialized (~11% of them on real RLBench scenes); the dense 10-channel grid
-  exists only on request (`VoxelBatch.dense`, for tests and pictures).
+  exists only on request (`VoxelBatch.dense`, for tests and pictures);
+- the occupied patches store 7 of the 10 channels: the index coordinates are a function of the patch id
+  (`voxel_coordinates`), so the network applies their term of the patch embedding in closed form
+  (`PerAct3DNetwork.embed_patches`) instead of reading 3 more floats per voxel.
 
 The scatter-mean is a scatter-add of features and counts into the occupied patches, then a divide.
 """
@@ -21,6 +24,7 @@ from torch import Tensor
 
 
 NUM_FEATURES = 10  # mean xyz (3), mean rgb (3), occupancy (1), normalized index coords (3)
+STORED_FEATURES = 7  # the first 7, stored per voxel of the occupied patches; the coordinates follow from patch_id
 OCCUPANCY_CHANNEL = 6
 
 
@@ -57,7 +61,7 @@ class VoxelBatch:
     patch: int
     patch_sample: Tensor  # (V,) long
     patch_id: Tensor  # (V,) long, in [0, (grid/patch)^3)
-    patch_features: Tensor  # (V, patch^3, 10): PerAct's features for every voxel of each occupied patch
+    patch_features: Tensor  # (V, patch^3, 7): PerAct's features but the index coordinates, per voxel of each patch
     voxel_occupied: Tensor  # (V, patch^3) bool: which voxels of each occupied patch hold points
     voxel_count: Tensor  # (V, patch^3) float: points per voxel
     patch_occupied: Tensor  # (B, P^3) bool
@@ -85,10 +89,10 @@ class VoxelBatch:
         dev = self.patch_features.device
         pm = torch.arange(g**3, device=dev)
         flat = torch.zeros(b, g**3, NUM_FEATURES, device=dev)  # (B, G^3 patch-major, 10)
-        # empty voxels still carry their index coordinates, as in PerAct
-        flat[..., 7:10] = _normalized_coords(patch_major_to_ijk(pm, g, p), g)
+        # every voxel carries its index coordinates, empty ones too, as in PerAct
+        flat[..., STORED_FEATURES:] = _normalized_coords(patch_major_to_ijk(pm, g, p), g)
         flat = flat.reshape(b * self.num_patches, p**3, NUM_FEATURES)
-        flat[self.patch_sample * self.num_patches + self.patch_id] = self.patch_features
+        flat[self.patch_sample * self.num_patches + self.patch_id, :, :STORED_FEATURES] = self.patch_features
         flat = flat.reshape(b, g**3, NUM_FEATURES)
         raster = patch_major_to_ijk(pm, g, p)  # (G^3, 3)
         out = torch.empty_like(flat)
@@ -99,6 +103,16 @@ class VoxelBatch:
 def _normalized_coords(ijk: Tensor, grid: int) -> Tensor:
     """Voxel index -> coordinate of its centre in (-1, 1)."""
     return (ijk.float() + 0.5) * (2.0 / grid) - 1.0
+
+
+def voxel_coordinates(grid: int, patch: int) -> tuple[Tensor, Tensor]:
+    """PerAct's index coordinates, split so that coords[patch_id, offset] = in_patch[offset] + patch_shift[patch_id]:
+    in_patch (p^3, 3) are the coordinates of patch 0's voxels, patch_shift (P^3, 3) each patch's displacement."""
+    n = grid // patch
+    r = torch.arange(patch)
+    offsets = torch.stack(torch.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3)  # (p^3, 3)
+    corners = patch_major_to_ijk(torch.arange(n**3) * patch**3, grid, patch)  # (P^3, 3) first voxel of each patch
+    return _normalized_coords(offsets, grid), corners.float() * (2.0 / grid)
 
 
 class Voxelizer:
@@ -117,8 +131,6 @@ class Voxelizer:
             raise ValueError(f"bounds must be (x_min, y_min, z_min, x_max, y_max, z_max); got {bounds}")
         self.bounds = tuple(float(x) for x in bounds)
         self.grid, self.patch = grid, patch
-        p = torch.arange(patch)
-        self._offsets = torch.stack(torch.meshgrid(p, p, p, indexing="ij"), -1).reshape(-1, 3)  # (p^3, 3)
 
     def voxel_size(self) -> Tensor:
         """(3,) edge length of a voxel per axis, metres."""
@@ -160,13 +172,10 @@ class Voxelizer:
         count = acc[..., 6]
         occ = count > 0
         pid = patch_u % npatch
-        base = torch.stack([pid // (m * m), (pid // m) % m, pid % m], -1) * p  # (V, 3) first voxel of each patch
-        coords = _normalized_coords(base[:, None, :] + self._offsets.to(dev)[None], g)  # (V, p^3, 3)
-        # (V, p^3, 10) written in place: mean [xyz, rgb] (0 where empty), occupancy, coordinates; one pass each
-        features = torch.empty(v, p3, NUM_FEATURES, device=dev, dtype=dt)
+        # (V, p^3, 7) written in place: mean [xyz, rgb] (0 where empty), then occupancy; one pass each
+        features = torch.empty(v, p3, STORED_FEATURES, device=dev, dtype=dt)
         torch.div(acc[..., :6], count.clamp(min=1)[..., None], out=features[..., :6])
         features[..., OCCUPANCY_CHANNEL] = occ
-        features[..., OCCUPANCY_CHANNEL + 1:] = coords
         return VoxelBatch(
             batch_size=b, grid=g, patch=p, patch_sample=patch_u // npatch, patch_id=pid,
             patch_features=features, voxel_occupied=occ, voxel_count=count,

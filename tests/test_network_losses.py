@@ -16,7 +16,7 @@ from lerobot_peract3d.modeling_peract3d import PerAct3DPolicy
 from lerobot_peract3d.network import LocalDecoder, PerAct3DNetwork
 from lerobot_peract3d.text import tokenize
 from lerobot_peract3d.observation import batch_to_points
-from lerobot_peract3d.voxelizer import Voxelizer, raster_to_patch_major
+from lerobot_peract3d.voxelizer import Voxelizer, patch_major_to_ijk, raster_to_patch_major
 from tiny_configs import TINY_POLICY, tiny_network_config
 
 
@@ -43,6 +43,26 @@ def test_network_shapes():
     lp = full.translation_log_probs()
     assert lp.shape == (3, 20**3)
     torch.testing.assert_close(lp.exp().sum(-1), torch.ones(3))
+
+
+def test_patch_embedding_of_the_stored_channels_equals_peracts_on_all_ten():
+    """The voxelizer stores 7 channels; embed_patches applies the index coordinates' term in closed form. Values
+    and weight gradients must equal PerAct's linear patch embedding of the 10 channels written out per voxel."""
+    torch.manual_seed(0)
+    net = PerAct3DNetwork(tiny_network_config())
+    vox = Voxelizer((0, 0, 0, 1, 1, 1), 20, 5)(torch.rand(2, 400, 3), torch.rand(2, 400, 3) * 2 - 1)
+    ids = vox.patch_id[:, None] * 125 + torch.arange(125)  # (V, p^3) patch-major voxel ids
+    ijk = patch_major_to_ijk(ids.flatten(), 20, 5).reshape(-1, 125, 3)
+    all_ten = torch.cat([vox.patch_features, (ijk + 0.5) / 10 - 1], -1)  # (V, p^3, 10): centres in (-1, 1)
+    assert all_ten.shape[-1] == 10 and vox.patch_id.unique().numel() > 20
+    target = torch.randn(vox.patch_id.numel(), net.cfg.token_dim)
+    grads = []
+    for out in (net.patch_embed(all_ten.flatten(1)), net.embed_patches(vox.patch_features, vox.patch_id)):
+        net.zero_grad()
+        (out * target).sum().backward()
+        grads.append((out.detach(), net.patch_embed.weight.grad.clone(), net.patch_embed.bias.grad.clone()))
+    for want, got in zip(grads[0], grads[1]):
+        torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-4)
 
 
 def test_translation_loss_is_ce_over_all_voxels():
@@ -170,7 +190,6 @@ def test_coarse_outputs_equal_the_naive_decoder():
     net, vox, hidden, visible = _seeded_net_and_grid(decoder="query")
     seen = {}
     net.layers[-1].register_forward_hook(lambda m, i, o: seen.__setitem__("z", o))
-    net.patch_embed.register_forward_hook(lambda m, i, o: seen.__setitem__("tok", o))
     net.coarse_dynamic.register_forward_hook(lambda m, i, o: seen.__setitem__("dyn", o))
     proprio = torch.randn(2, 4)
     with torch.no_grad():
@@ -178,7 +197,8 @@ def test_coarse_outputs_equal_the_naive_decoder():
                   ["a b", "c"], occupancy=True)
         content = torch.where(hidden[..., None], net.mask_token, net.empty_token)
         rows = visible.nonzero().flatten()
-        content[vox.patch_sample[rows], vox.patch_id[rows]] = seen["tok"]
+        content[vox.patch_sample[rows], vox.patch_id[rows]] = net.embed_patches(vox.patch_features[rows],
+                                                                                 vox.patch_id[rows])
         q = content + net.patch_pos + net.proprio_embed(proprio)[:, None]  # (B, P^3, d)
         k, v = net.dec_kv(net.dec_norm_kv(seen["z"])).chunk(2, -1)
         attn = torch.softmax(net.dec_q(q) @ k.transpose(1, 2) / k.shape[-1] ** 0.5, -1)

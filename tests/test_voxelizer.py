@@ -8,7 +8,7 @@ import torch
 
 from lerobot_peract3d import schema
 from lerobot_peract3d.geometry import depth_to_world_points, valid_depth_mask
-from lerobot_peract3d.voxelizer import NUM_FEATURES, Voxelizer, patch_major_to_ijk, raster_to_patch_major
+from lerobot_peract3d.voxelizer import NUM_FEATURES, STORED_FEATURES, Voxelizer, patch_major_to_ijk, raster_to_patch_major
 
 BOUNDS = (-0.5, -0.2, 0.5, 0.5, 0.8, 1.5)
 
@@ -72,7 +72,7 @@ def test_voxelizer_matches_naive_loop(g, p):
 
 def test_voxelizer_empty_and_all_dropped():
     vox = Voxelizer(BOUNDS, 10, 5)(torch.full((2, 50, 3), 9.0), torch.zeros(2, 50, 3))
-    assert vox.patch_id.numel() == 0 and vox.patch_features.shape == (0, 125, NUM_FEATURES)
+    assert vox.patch_id.numel() == 0 and vox.patch_features.shape == (0, 125, STORED_FEATURES)
     assert not vox.occupancy.any()
     dense = vox.dense()
     assert dense.shape == (2, NUM_FEATURES, 10, 10, 10) and dense[:, :7].abs().sum() == 0
