@@ -99,7 +99,7 @@ def _ours(args, queue) -> None:
     rss_imports = _rss_mb()
     torch.manual_seed(0)
     policy = PerAct3DPolicy(PerAct3DConfig(device="cpu", reconstruction=args.reconstruction, decoder=args.decoder))
-    opt = torch.optim.AdamW(policy.get_optim_params(), lr=5e-4, weight_decay=1e-6)
+    opt = policy.config.get_optimizer_preset().build(policy.get_optim_params())  # what lerobot-train builds
 
     def train_step():
         policy.train()

@@ -10,13 +10,22 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
-from lerobot.optim import AdamWConfig
+from lerobot.optim import AdamWConfig, OptimizerConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 
 from lerobot_peract3d import schema
 
 RECONSTRUCTION_MODES = ("none", "full", "masked")
 MASK_SCOPES = ("input", "encoder", "reconstruction")
+
+
+@OptimizerConfig.register_subclass("adamw_fused")
+@dataclass
+class FusedAdamWConfig(AdamWConfig):
+    """LeRobot's AdamW with torch's fused kernel (CPU and CUDA): the same update, 2.5 ms a step for our 161
+    parameter tensors on one CPU thread instead of 11 ms for torch's per-tensor loop, LeRobot's default there."""
+
+    fused: bool = True
 
 
 @PreTrainedConfig.register_subclass("peract3d")
@@ -172,8 +181,8 @@ class PerAct3DConfig(PreTrainedConfig):
             raise ValueError(f"unknown cameras {unknown}; schema.CAMERAS = {schema.CAMERAS}")
 
     def get_optimizer_preset(self) -> AdamWConfig:
-        return AdamWConfig(lr=self.optimizer_lr, weight_decay=self.optimizer_weight_decay,
-                           betas=tuple(self.optimizer_betas))
+        return FusedAdamWConfig(lr=self.optimizer_lr, weight_decay=self.optimizer_weight_decay,
+                                betas=tuple(self.optimizer_betas))
 
     def get_scheduler_preset(self) -> CosineDecayWithWarmupSchedulerConfig | None:
         if self.scheduler_warmup_steps <= 0:

@@ -96,6 +96,33 @@ def test_configs_lr_schedule_spans_the_run_and_bad_fields_are_refused():
         assert isinstance(chain[-1], ValueError) and field in str(chain[-1]), chain
 
 
+def test_preset_optimizer_is_fused_adamw_with_the_same_updates():
+    """lerobot-train builds the policy's preset: AdamW on torch's fused kernel. Its steps must match torch's
+    reference AdamW (LeRobot's default there) on the same gradients, weight decay included."""
+    import torch
+
+    cfg = parse(REPO / "configs" / "masked_reconstruction.json", [])
+    cfg.validate()
+    assert type(cfg.optimizer).__name__ == "FusedAdamWConfig" and cfg.optimizer.fused
+    torch.manual_seed(0)
+    start = [torch.randn(37, 5), torch.randn(11)]
+    grads = [[torch.randn_like(t) for t in start] for _ in range(5)]
+    finals = []
+    for build in (cfg.optimizer.build, lambda ps: torch.optim.AdamW(ps, lr=cfg.optimizer.lr, betas=cfg.optimizer.betas,
+                                                                    weight_decay=cfg.optimizer.weight_decay)):
+        params = [torch.nn.Parameter(t.clone()) for t in start]
+        opt = build(params)
+        for step in grads:
+            for p, g in zip(params, step):
+                p.grad = g.clone()
+            opt.step()
+        finals.append([p.detach() for p in params])
+    assert opt.defaults.get("fused") is not True  # the reference really is the unfused loop
+    for got, want, first in zip(finals[0], finals[1], start):
+        assert not torch.equal(got, first)
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
+
+
 def _train(*args: str) -> None:
     env = dict(os.environ, HF_HUB_OFFLINE="1", OMP_NUM_THREADS="1", MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
     res = subprocess.run([str(LEROBOT_TRAIN), *args], cwd=REPO, env=env, capture_output=True, text=True,
