@@ -51,7 +51,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                     help="dataset folder (must not exist unless --resume); default $HF_LEROBOT_HOME/<repo-id>")
     ap.add_argument("--episodes", type=int, default=10, help="successful demos to add")
     ap.add_argument("--condition", default="open_drawer", help=f"one of {', '.join(schema.CONDITIONS)}")
-    ap.add_argument("--drawer", default="random", help="top, middle, bottom, or random (drawn per seed)")
+    ap.add_argument("--drawer", default="random",
+                    help="top, middle, bottom, random (drawn per seed) or cycle (top, middle, bottom in turn by seed)")
     ap.add_argument("--seed", type=int, default=0, help="first episode seed (each attempt uses the next one)")
     ap.add_argument("--resume", action="store_true", help="append to the dataset at --root")
     ap.add_argument("--frames", choices=FRAME_MODES, default="all",
@@ -74,8 +75,8 @@ def check_args(args: argparse.Namespace) -> None:
                           f"'-', '_', '.'): {e}") from None
     if args.condition not in schema.CONDITIONS:
         raise RecordError(f"--condition {args.condition!r} is unknown; expected one of {schema.CONDITIONS}")
-    if args.drawer != "random" and args.drawer not in schema.DRAWERS:
-        raise RecordError(f"--drawer {args.drawer!r} is unknown; expected 'random' or one of {schema.DRAWERS}")
+    if args.drawer not in schema.DRAWER_CHOICES:
+        raise RecordError(f"--drawer {args.drawer!r} is unknown; expected one of {schema.DRAWER_CHOICES}")
     if args.episodes < 1:
         raise RecordError(f"--episodes must be at least 1, got {args.episodes}")
     if not 0 <= args.seed < schema.EVAL_SEED_OFFSET:

@@ -28,6 +28,17 @@ CONDITIONS: tuple[str, ...] = (
     "square_handles",
 )
 DRAWERS: tuple[str, ...] = ("top", "middle", "bottom")
+# how an episode's drawer is chosen when none is named: drawn with its pose, or top, middle, bottom in turn by
+# seed (balanced demos: 10 random draws gave 1 top drawer in 10)
+DRAWER_MODES: tuple[str, ...] = ("random", "cycle")
+DRAWER_CHOICES: tuple[str, ...] = DRAWERS + DRAWER_MODES
+
+
+def check_drawer(drawer: str, flag: str) -> str:
+    """`drawer` if it is a drawer or a drawer mode; else a ValueError that names the flag."""
+    if drawer not in DRAWER_CHOICES:
+        raise ValueError(f"{flag}={drawer!r} is unknown; expected one of {DRAWER_CHOICES}")
+    return drawer
 
 
 def instruction(drawer: str) -> str:

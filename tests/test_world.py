@@ -19,10 +19,20 @@ from lerobot_peract3d.sim.world import SUCCESS_OPENING_M, draw_episode
 def test_unknown_names_are_clear_errors():
     with pytest.raises(ValueError, match="unknown condition 'blue_drawer'"):
         draw_episode(0, "blue_drawer")
-    with pytest.raises(ValueError, match="unknown drawer 'left'"):
+    with pytest.raises(ValueError, match="drawer='left' is unknown"):
         draw_episode(0, "open_drawer", "left")
     with pytest.raises(ValueError, match="unknown condition"):
         DrawerKeyframeEnv(condition="nope")
+
+
+def test_cycled_drawers_take_turns_on_the_same_poses():
+    """--drawer cycle balances the demos' drawers by seed and leaves each seed's pose and appearance as drawn."""
+    cycled = [draw_episode(seed, "open_drawer", "cycle") for seed in range(6)]
+    assert [e.drawer for e in cycled] == ["top", "middle", "bottom"] * 2
+    for e in cycled:
+        drawn = draw_episode(e.seed, "open_drawer", "random")
+        assert (e.cabinet_xy, e.cabinet_yaw, e.cabinet) == (drawn.cabinet_xy, drawn.cabinet_yaw, drawn.cabinet)
+    assert len({e.cabinet_xy for e in cycled}) == 6
 
 
 def test_variations_differ_from_training_and_are_seeded():

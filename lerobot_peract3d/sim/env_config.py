@@ -101,8 +101,7 @@ class RobosuiteDrawerEnv(EnvConfig):
     def __post_init__(self):
         if self.task not in schema.CONDITIONS:
             raise ValueError(f"--env.task={self.task!r} is not a condition; expected one of {schema.CONDITIONS}")
-        if self.drawer != "random" and self.drawer not in schema.DRAWERS:
-            raise ValueError(f"--env.drawer={self.drawer!r}; expected 'random' or one of {schema.DRAWERS}")
+        schema.check_drawer(self.drawer, "--env.drawer")
 
     def get_env_processors(self):
         """lerobot-eval runs these around the policy's own processors: depth channel-first before them."""

@@ -18,7 +18,7 @@ from robosuite.models.objects import MujocoXMLObject
 from robosuite.models.tasks import ManipulationTask
 
 from lerobot_peract3d.keyframes import peract_time
-from lerobot_peract3d.schema import CAMERAS, CONDITIONS, DRAWERS, IMAGE_HEIGHT, IMAGE_WIDTH, STATE_DIM
+from lerobot_peract3d.schema import CAMERAS, CONDITIONS, DRAWERS, IMAGE_HEIGHT, IMAGE_WIDTH, STATE_DIM, check_drawer
 from lerobot_peract3d.sim.cabinet import CabinetSpec, spec_for, write_cabinet_xml
 from lerobot_peract3d.sim.cameras import CameraFrame, add_static_cameras, render_cameras
 
@@ -49,16 +49,17 @@ class EpisodeSpec:
 
 
 def draw_episode(seed: int, condition: str = "open_drawer", drawer: str = "random") -> EpisodeSpec:
-    """Draw an episode's cabinet pose, appearance and (if `drawer == "random"`) its target drawer."""
+    """Draw an episode's cabinet pose, appearance and target drawer: named, drawn ("random") or DRAWERS[seed % 3]
+    ("cycle"). The pose and appearance depend on the seed alone, whatever the drawer."""
     if condition not in CONDITIONS:
         raise ValueError(f"unknown condition {condition!r}; expected one of {CONDITIONS}")
-    if drawer != "random" and drawer not in DRAWERS:
-        raise ValueError(f"unknown drawer {drawer!r}; expected one of {DRAWERS} or 'random'")
+    check_drawer(drawer, "drawer")
     rng = np.random.default_rng([seed, EPISODE_DRAW_STREAM])
     xy = (float(rng.uniform(*CABINET_X_RANGE)), float(rng.uniform(*CABINET_Y_RANGE)))
     yaw = float(np.deg2rad(rng.uniform(*CABINET_YAW_RANGE_DEG)))
-    picked = DRAWERS[int(rng.integers(len(DRAWERS)))]
-    return EpisodeSpec(seed=seed, condition=condition, drawer=picked if drawer == "random" else drawer,
+    picked = {"random": DRAWERS[int(rng.integers(len(DRAWERS)))], "cycle": DRAWERS[seed % len(DRAWERS)]}.get(drawer,
+                                                                                                          drawer)
+    return EpisodeSpec(seed=seed, condition=condition, drawer=picked,
                        cabinet=spec_for(condition, rng), cabinet_xy=xy, cabinet_yaw=yaw)
 
 
