@@ -10,7 +10,7 @@
 3. picks each row's checkpoint as the paper did, by success on the *training* episodes (the recorded seeds,
    replayed with `--env.seed_offset=0`), the later checkpoint on ties; reports (and does not use) the one the
    validation seeds would pick: closed-loop success on their poses, then their demos' offline keyframe error;
-4. evaluates the chosen checkpoint on every condition with `lerobot-eval` on fixed eval seeds (from 100000 on),
+4. evaluates the chosen checkpoint on every condition with `lerobot-eval` on fixed eval seeds (from 101000 on),
    at least 25 episodes per cell at budget 1, and prints a Markdown table laid out like the paper's with each
    cell's Wilson 95% interval and the paper's figure beside it; writes table1.json and table1.png.
 Every step is a real `conversion.record`, `lerobot-train` or `lerobot-eval` run; finished steps are reused.
