@@ -34,11 +34,11 @@ VALIDATION_DEMOS = 20
 STEP_NAMES = ("pregrasp", "grasp", "close", "pull", "release", "retreat")  # the expert's keyframes, in order
 
 
-def ensure_recorded(root: Path, repo_id: str, seed: int, episodes: int) -> None:
+def ensure_recorded(root: Path, repo_id: str, seed: int, episodes: int, drawer: str = "random") -> None:
     if (root / "meta" / "info.json").is_file():
         return
     cmd = [sys.executable, "-m", "conversion.record", "--repo-id", repo_id, "--root", str(root), "--episodes",
-           str(episodes), "--condition", "open_drawer", "--drawer", "random", "--seed", str(seed),
+           str(episodes), "--condition", "open_drawer", "--drawer", drawer, "--seed", str(seed),
            "--frames", "keyframes", "--every", "10"]
     print("$ " + " ".join(cmd), flush=True)
     subprocess.run(cmd, check=True)
@@ -117,13 +117,14 @@ def scoring_sets(train_ds, val_ds) -> tuple[list[dict], list[int], list[dict], l
             {k: np.stack(v) for k, v in targets.items()})
 
 
-def score_checkpoint(checkpoint: Path, out: Path | None) -> dict:
-    """Validation scores of a saved policy (table1 reports which checkpoint they would pick)."""
+def score_checkpoint(checkpoint: Path, out: Path | None, train_data: Path = TRAIN_DATA) -> dict:
+    """Validation scores of a saved policy (table1 reports which checkpoint they would pick); `train_data` is
+    the checkpoint's training set, whose targets give each prediction's distance to the nearest one."""
     from conversion.reader import open_dataset
     from lerobot_peract3d.modeling_peract3d import PerAct3DPolicy
 
     policy = PerAct3DPolicy.from_pretrained(checkpoint)
-    _, _, val_rows, val_steps, targets = scoring_sets(open_dataset("local/open_drawer", TRAIN_DATA),
+    _, _, val_rows, val_steps, targets = scoring_sets(open_dataset("local/open_drawer", train_data),
                                                       open_dataset("local/validation", VALIDATION_DATA))
     res = summarize(score(policy, val_rows, val_steps, targets))
     print(json.dumps(res["all"]))
@@ -152,7 +153,7 @@ def train_one(args: argparse.Namespace) -> int:
     sched_cfg = policy.config.get_scheduler_preset()
     scheduler = sched_cfg.build(optimizer, args.steps) if sched_cfg else None
 
-    train_ds = open_dataset("local/open_drawer", TRAIN_DATA)
+    train_ds = open_dataset("local/open_drawer", args.train_data)
     val_ds = open_dataset("local/validation", VALIDATION_DATA)
     t0 = time.perf_counter()
     train_rows, train_kf, val_rows, val_steps, train_targets = scoring_sets(train_ds, val_ds)
@@ -245,6 +246,8 @@ def main(argv=None) -> int:
     ap.add_argument("--checkpoint", type=Path, default=None,
                     help="only score this pretrained_model folder on the validation demos (JSON to --json)")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--train-data", type=Path, default=TRAIN_DATA,
+                    help="the training demos (recorded with seeds 0-9 if missing, --drawer random)")
     ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     variants = {"query": {"decoder": "query"}, "local": {"decoder": "local"}}
@@ -255,14 +258,14 @@ def main(argv=None) -> int:
     if unknown:
         ap.error(f"unknown variants {unknown}: define them with --variant NAME=JSON")
     if args.checkpoint:
-        score_checkpoint(args.checkpoint, args.json)
+        score_checkpoint(args.checkpoint, args.json, args.train_data)
         return 0
     if args.worker:
         args.decoder, args.json = args.worker, str(args.out / f"{args.worker}.json")
         args.variant_fields = variants[args.worker]
         return train_one(args)
 
-    ensure_recorded(TRAIN_DATA, "local/open_drawer", 0, 10)
+    ensure_recorded(args.train_data, "local/open_drawer", 0, 10)
     ensure_recorded(VALIDATION_DATA, "local/validation", VALIDATION_SEED, VALIDATION_DEMOS)
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": str(args.threads)}
     procs, pending = [], list(args.decoders)
@@ -272,7 +275,8 @@ def main(argv=None) -> int:
             cmd = [sys.executable, "-m", "benchmarks.generalization", "--worker", d, "--config", args.config,
                    "--steps", str(args.steps), "--eval-every", str(args.eval_every), "--batch-size",
                    str(args.batch_size), "--seed", str(args.seed), "--threads", str(args.threads),
-                   "--out", str(args.out)] + (["--override", args.override] if args.override else [])
+                   "--out", str(args.out), "--train-data", str(args.train_data)]
+            cmd += ["--override", args.override] if args.override else []
             cmd += [f"--variant={v}" for v in args.variant]
             procs.append((d, subprocess.Popen(cmd, env=env)))
         d, p = procs[0]

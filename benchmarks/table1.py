@@ -31,7 +31,7 @@ from pathlib import Path
 from scipy.stats import binomtest
 
 from lerobot_peract3d.cards import PAPER_TABLE_I
-from lerobot_peract3d.schema import CONDITIONS
+from lerobot_peract3d.schema import CONDITIONS, DRAWER_MODES
 
 ROWS = {  # row name -> (config file, the paper's Table I row)
     PAPER_TABLE_I[mode][0]: (f"configs/{stem}.json", PAPER_TABLE_I[mode][1])
@@ -81,6 +81,18 @@ def evaluate(checkpoint: Path, condition: str, episodes: int, out: Path, seed: i
     return [bool(s) for s in metrics["successes"]]
 
 
+def check_demo_drawers(data: Path, drawer: str) -> None:
+    """The recorded demos' drawers must be the ones `--drawer` gives their seeds: a dataset recorded another way
+    would train every row on other demos than the command says."""
+    from conversion.reader import recorded_drawers
+    from lerobot_peract3d.sim.world import draw_episode
+
+    other = {s: d for s, d in recorded_drawers(data).items() if d != draw_episode(s, drawer=drawer).drawer}
+    if other:
+        raise RuntimeError(f"{data} holds demos whose drawers are not --drawer {drawer}'s (seed: drawer {other}): "
+                           "remove it, or pass the --drawer it was recorded with")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.table1", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -88,6 +100,8 @@ def main(argv=None) -> int:
     ap.add_argument("--eval-episodes", type=int, default=None, help="episodes per cell (default max(2, 25 x budget))")
     ap.add_argument("--out", type=Path, default=Path("outputs/table1"))
     ap.add_argument("--data", type=Path, default=Path("data/open_drawer_keyframes"))
+    ap.add_argument("--drawer", default="random", choices=list(DRAWER_MODES),
+                    help="how the demos' drawers are chosen, if --data must be recorded (conversion.record --drawer)")
     ap.add_argument("--rows", nargs="+", default=list(ROWS), choices=list(ROWS))
     ap.add_argument("--conditions", nargs="+", default=list(CONDITIONS), choices=list(CONDITIONS))
     ap.add_argument("--jobs", type=int, default=2, choices=(1, 2),
@@ -100,7 +114,7 @@ def main(argv=None) -> int:
 
     if not (args.data / "meta" / "info.json").is_file():
         run([sys.executable, "-m", "conversion.record", "--repo-id", REPO_ID, "--root", str(args.data),
-             "--episodes", str(DEMOS), "--condition", "open_drawer", "--drawer", "random", "--seed", "0",
+             "--episodes", str(DEMOS), "--condition", "open_drawer", "--drawer", args.drawer, "--seed", "0",
              "--frames", "keyframes", "--every", str(DEMO_AUGMENTATION_EVERY)], out / "record.log")
     from conversion.reader import recorded_seeds
     from conversion.reader import frame_selection
@@ -110,6 +124,7 @@ def main(argv=None) -> int:
                            f"PerAct's replay (--frames keyframes --every {DEMO_AUGMENTATION_EVERY}): remove it or "
                            "pass another --data")
 
+    check_demo_drawers(args.data, args.drawer)
     train_seeds = recorded_seeds(args.data)
     from benchmarks.generalization import VALIDATION_DATA, VALIDATION_DEMOS, VALIDATION_SEED, ensure_recorded
 
@@ -142,7 +157,7 @@ def main(argv=None) -> int:
             js = out / stem / f"validation_{ckpt.name}.json"
             if not js.is_file():
                 run([sys.executable, "-m", "benchmarks.generalization", "--checkpoint", str(ckpt / "pretrained_model"),
-                     "--json", str(js)], js.with_suffix(".log"), threads)
+                     "--json", str(js), "--train-data", str(args.data)], js.with_suffix(".log"), threads)
             validation[n] = {**json.loads(js.read_text())["all"], "successes": sum(val_run.result()),
                              "episodes": select_episodes}
         val_pick = max(validation, key=lambda n: (validation[n]["successes"], -validation[n]["position_cm_median"], n))

@@ -144,15 +144,21 @@ def frame_selection(root: Path) -> tuple[str, int | None]:
     return meta.get("frames", "all"), meta.get("every")
 
 
-def recorded_seeds(root: Path) -> list[int]:
-    """Seeds of the episodes already in a dataset (read from its parquet data, no LeRobot needed)."""
+def recorded_drawers(root: Path) -> dict[int, str]:
+    """Seed -> target drawer of the episodes already in a dataset (read from its parquet data, no LeRobot needed)."""
     import pyarrow.parquet as pq
 
-    seeds: set[int] = set()
+    drawers: dict[int, str] = {}
     for f in sorted((root / "data").glob("chunk-*/file-*.parquet")):
-        col = pq.read_table(f, columns=[schema.EPISODE_SEED_KEY]).column(schema.EPISODE_SEED_KEY).to_pylist()
-        seeds.update(int(np.asarray(v).reshape(-1)[0]) for v in col)
-    return sorted(seeds)
+        table = pq.read_table(f, columns=[schema.EPISODE_SEED_KEY, schema.EPISODE_DRAWER_KEY]).to_pydict()
+        for seed, drawer in zip(table[schema.EPISODE_SEED_KEY], table[schema.EPISODE_DRAWER_KEY]):
+            drawers[int(np.asarray(seed).reshape(-1)[0])] = schema.DRAWERS[int(np.asarray(drawer).reshape(-1)[0])]
+    return dict(sorted(drawers.items()))
+
+
+def recorded_seeds(root: Path) -> list[int]:
+    """Seeds of the episodes already in a dataset, in order."""
+    return list(recorded_drawers(root))
 
 
 def open_dataset(repo_id: str, root: str | Path | None = None, **kwargs):

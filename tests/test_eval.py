@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from benchmarks.table1 import markdown, wilson
+from benchmarks.table1 import check_demo_drawers, markdown, wilson
 from tiny_configs import RECORDED_REPO, RECORDED_SEEDS
 
 BIN = Path(sys.executable).parent
@@ -82,6 +82,14 @@ def test_seed_offset_replays_training_episodes_and_eval_seeds_are_apart():
     _, info = env.reset(seed=RECORDED_SEEDS[1])
     assert info["episode_seed"] >= 100_000
     env.close()
+
+
+def test_table1_refuses_demos_recorded_with_another_drawer_mode(recorded_dataset):
+    """The session's demos (seeds 8, 9) were drawn with --drawer random: middle, top. --drawer cycle would give
+    seed 8 the bottom drawer, so a table1 run that says cycle must not train on them."""
+    check_demo_drawers(recorded_dataset, "random")
+    with pytest.raises(RuntimeError, match=r"not --drawer cycle's \(seed: drawer \{8: 'middle'\}\)"):
+        check_demo_drawers(recorded_dataset, "cycle")
 
 
 def test_env_config_rejects_unknown_condition():
