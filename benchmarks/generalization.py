@@ -27,11 +27,12 @@ from pathlib import Path
 
 import numpy as np
 
+from lerobot_peract3d.schema import EXPERT_KEYFRAME_NAMES
+
 TRAIN_DATA = Path("data/open_drawer_keyframes")  # table1's training demos
 VALIDATION_DATA = Path("data/validation_keyframes")
 VALIDATION_SEED = 1000
 VALIDATION_DEMOS = 20
-STEP_NAMES = ("pregrasp", "grasp", "close", "pull", "release", "retreat")  # the expert's keyframes, in order
 
 
 def ensure_recorded(root: Path, repo_id: str, seed: int, episodes: int, drawer: str = "random") -> None:
@@ -99,7 +100,8 @@ def summarize(errors: list[dict]) -> dict:
                 "rotation_deg_median": float(np.median([e["rotation_deg"] for e in es])),
                 "gripper_accuracy": float(np.mean([e["gripper_ok"] for e in es])),
                 "to_training_cm_median": float(np.nanmedian([e["to_training_cm"] for e in es]))}
-    per_step = {STEP_NAMES[k] if k < len(STEP_NAMES) else f"step{k}": stats([e for e in errors if e["step"] == k])
+    names = EXPERT_KEYFRAME_NAMES
+    per_step = {names[k] if k < len(names) else f"step{k}": stats([e for e in errors if e["step"] == k])
                 for k in sorted({e["step"] for e in errors})}
     return {"all": stats(errors), "per_step": per_step}
 

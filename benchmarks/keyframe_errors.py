@@ -38,7 +38,7 @@ def step_errors(action: np.ndarray, expert: np.ndarray) -> dict:
             "gripper_ok": bool((action[7] >= 0.5) == (expert[7] >= 0.5))}
 
 
-def first_failure(steps: list[dict], names: list[str]) -> str | None:
+def first_failure(steps: list[dict], names: tuple[str, ...] | list[str]) -> str | None:
     for i, e in enumerate(steps):
         what = [k for k, bad in (("position", e["position_cm"] > POSITION_TOLERANCE_CM),
                                  ("rotation", e["rotation_deg"] > ROTATION_TOLERANCE_DEG),
@@ -70,8 +70,7 @@ def run_episode(env, policy, pre, post, seed: int, env_pre) -> dict:
         obs, _, success, truncated, info = env.step(action)
         if success or truncated:
             break
-    names = ["pregrasp", "grasp", "close", "pull", "release", "retreat"]  # the expert's usual keyframes
-    failure = None if success else (first_failure(steps, names) or "no step off tolerance: the drawer did not open")
+    failure = None if success else (first_failure(steps, schema.EXPERT_KEYFRAME_NAMES) or "no step off tolerance: the drawer did not open")
     return {"seed": seed, "drawer": info.get("drawer", env.world.episode.drawer), "success": bool(success),
             "expert_success": bool(demo.success), "failure": failure, "steps": steps}
 

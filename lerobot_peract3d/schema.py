@@ -110,6 +110,8 @@ EVAL_SEED_OFFSET = 100_000
 
 # Episodes the policy is run for at most, in keyframes (an expert demo has about 6).
 MAX_KEYFRAMES = 10
+# The expert's keyframes, in order, as the benchmarks name them ("release": the gripper opens on the pulled drawer)
+EXPERT_KEYFRAME_NAMES: tuple[str, ...] = ("pregrasp", "grasp", "close", "pull", "release", "retreat")
 
 
 def env_obs_key(feature_key: str) -> str:
