@@ -35,11 +35,11 @@ VALIDATION_SEED = 1000
 VALIDATION_DEMOS = 20
 
 
-def ensure_recorded(root: Path, repo_id: str, seed: int, episodes: int, drawer: str = "random") -> None:
+def ensure_recorded(root: Path, repo_id: str, seed: int, episodes: int) -> None:
     if (root / "meta" / "info.json").is_file():
         return
     cmd = [sys.executable, "-m", "conversion.record", "--repo-id", repo_id, "--root", str(root), "--episodes",
-           str(episodes), "--condition", "open_drawer", "--drawer", drawer, "--seed", str(seed),
+           str(episodes), "--condition", "open_drawer", "--drawer", "random", "--seed", str(seed),
            "--frames", "keyframes", "--every", "10"]
     print("$ " + " ".join(cmd), flush=True)
     subprocess.run(cmd, check=True)

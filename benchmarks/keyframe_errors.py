@@ -70,7 +70,8 @@ def run_episode(env, policy, pre, post, seed: int, env_pre) -> dict:
         obs, _, success, truncated, info = env.step(action)
         if success or truncated:
             break
-    failure = None if success else (first_failure(steps, schema.EXPERT_KEYFRAME_NAMES) or "no step off tolerance: the drawer did not open")
+    failure = None if success else (first_failure(steps, schema.EXPERT_KEYFRAME_NAMES)
+                                    or "no step off tolerance: the drawer did not open")
     return {"seed": seed, "drawer": info.get("drawer", env.world.episode.drawer), "success": bool(success),
             "expert_success": bool(demo.success), "failure": failure, "steps": steps}
 

@@ -75,8 +75,10 @@ def check_args(args: argparse.Namespace) -> None:
                           f"'-', '_', '.'): {e}") from None
     if args.condition not in schema.CONDITIONS:
         raise RecordError(f"--condition {args.condition!r} is unknown; expected one of {schema.CONDITIONS}")
-    if args.drawer not in schema.DRAWER_CHOICES:
-        raise RecordError(f"--drawer {args.drawer!r} is unknown; expected one of {schema.DRAWER_CHOICES}")
+    try:
+        schema.check_drawer(args.drawer, "--drawer")
+    except ValueError as e:
+        raise RecordError(str(e)) from None
     if args.episodes < 1:
         raise RecordError(f"--episodes must be at least 1, got {args.episodes}")
     if not 0 <= args.seed < schema.EVAL_SEED_OFFSET:

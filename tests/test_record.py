@@ -119,7 +119,7 @@ def test_keyframe_frames_keep_peract_replay(tmp_path, capsys):
 def test_bad_arguments_are_clear(tmp_path, recorded, capsys):
     cases = [
         (_args(tmp_path / "a", "--condition", "purple"), "--condition 'purple' is unknown"),
-        (_args(tmp_path / "a", "--drawer", "left"), "--drawer 'left' is unknown"),
+        (_args(tmp_path / "a", "--drawer", "left"), "--drawer='left' is unknown"),
         (_args(tmp_path / "a", "--episodes", "0"), "--episodes must be at least 1"),
         (_args(tmp_path / "a", "--seed", "100000"), "evaluation's"),
         (_args(recorded), "already exists; pass --resume"),
