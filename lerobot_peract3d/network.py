@@ -17,8 +17,8 @@ encode -> decode -> local -> heads.
   its receptive field is +-6 patches (+-30 cm), so "a handle here means a pre-grasp two patches out" is one
   kernel, reused at every pose: the role of PerAct's convolutional upsampler, at ~1/100 of its cost. It has no
   per-patch learned bias. A patch's in-patch offsets and its local feature come from an MLP over the U-Net's
-  feature there plus a skip of the voxel content of its neighbour patches (+-local_skip_radius) (sub-patch precision from the
-  handle's own voxels). `decoder="query"` keeps the earlier translation head (linear in the decoded query,
+  feature there plus a skip of the voxel content of its neighbour patches (+-local_skip_radius): sub-patch
+  precision from the handle's own voxels. `decoder="query"` keeps the earlier translation head (linear in the decoded query,
   with the learned position embedding), for side-by-side measurement.
 - heads: translation log p(voxel) = log_softmax over patches + log_softmax over the patch's 125 offsets, a
   proper distribution over all 10^6 voxels whose cross-entropy needs offsets at the target patch only. At
@@ -243,7 +243,10 @@ class LocalDecoder(nn.Module):
         """emb (B, P^3, c) content embedding (`content_embed` of the voxels' occupancy + RGB, 0 where empty or
         hidden), readout (B, P^3, c) `readout` of the decoded latents, flags (B, P^3, 2), cond (B, cond_dim) ->
         patch logits (B, P^3), features (B, P^3, c)."""
-        x = self.stem(self.grid(torch.cat([emb, readout, flags], -1)))  # (B, c, n, n, n)
+        # the 1x1x1 stem as a linear map in patch-id order: the grid transpose then moves c channels, not 2c + 2
+        stem = self.stem.weight.flatten(1)  # (c, 2c + 2)
+        x = F.linear(torch.cat([emb, readout, flags], -1), stem, self.stem.bias)  # (B, P^3, c)
+        x = self.grid(x).contiguous()  # (B, c, n, n, n)
         films = iter(self._films(cond))
 
         def act(y: Tensor) -> Tensor:
@@ -253,7 +256,8 @@ class LocalDecoder(nn.Module):
         y = act(self.down(x))  # (B, cc, n/2, n/2, n/2)
         for conv in self.mid:
             y = act(conv(y)) + y
-        y = x + self.up(F.interpolate(y, size=x.shape[-3:], mode="nearest"))  # (B, c, n, n, n)
+        # the 1x1x1 `up` commutes with nearest upsampling: applied at (n/2)^3, 8x fewer cells
+        y = x + F.interpolate(self.up(y), size=x.shape[-3:], mode="nearest")  # (B, c, n, n, n)
         y = act(self.fine(y)) + y
         logits = self.logit(y).flatten(1)  # (B, P^3)
         return logits, y.flatten(2).transpose(1, 2)
@@ -394,7 +398,8 @@ class PerAct3DNetwork(nn.Module):
         k, v = self.dec_kv(self.dec_norm_kv(enc.z)).chunk(2, -1)  # (B, L_lat, dh) each
         # queries carry the proprio too (PerAct's decoder skip-connects its proprio-tiled input features)
         qp = self.dec_q(table)[kind] + self.dec_q(self.patch_pos) + self.dec_q(prop)  # (B, P^3, dh) = dec_q(q)
-        attn = torch.softmax(qp @ k.transpose(1, 2) * k.shape[-1] ** -0.5, -1)  # (B, P^3, L_lat)
+        # the 1/sqrt(dh) scale goes on the (B, dh, L_lat) keys, not on the (B, P^3, L_lat) logits
+        attn = torch.softmax(qp @ (k.transpose(1, 2) * k.shape[-1] ** -0.5), -1)  # (B, P^3, L_lat)
         vo = v @ self.dec_out.weight.T  # (B, L_lat, d): values already mapped to the query space
         # coarse = head(q + attn @ vo + out_bias) + q . dynamic(cond)
         w_head = self.coarse_head.weight  # (2, d)

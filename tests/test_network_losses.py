@@ -256,6 +256,44 @@ def test_local_decoder_is_shift_equivariant():
     assert logits[inner].std() > 1e-4  # the object shows in the logits: not a comparison of constants
 
 
+def test_local_decoder_equals_its_plain_convolution_stack():
+    """The U-Net runs its 1x1x1 stem as a linear map before the grid transpose and its 1x1x1 `up` before the
+    nearest upsampling: both identities, checked (outputs and weight gradients) against the stack written out
+    as plain convolutions in channel-first order."""
+    torch.manual_seed(0)
+    n, b = 6, 2
+    cfg = tiny_network_config(voxel_size=5 * n, local_channels=4, local_coarse_channels=6)
+    dec = LocalDecoder(cfg, cond_dim=8)
+    torch.nn.init.normal_(dec.film.weight, std=0.3)
+    emb, readout = torch.randn(b, n**3, 4), torch.randn(b, n**3, 4)
+    flags, cond = (torch.rand(b, n**3, 2) > 0.5).float(), torch.randn(b, 8)
+
+    def plain() -> torch.Tensor:
+        films = iter(dec._films(cond))
+
+        def act(y):
+            gamma, beta = next(films)
+            return F.gelu(y * (1 + gamma) + beta)
+
+        x = dec.stem(dec.grid(torch.cat([emb, readout, flags], -1)))
+        y = act(dec.down(x))
+        for conv in dec.mid:
+            y = act(conv(y)) + y
+        y = x + dec.up(F.interpolate(y, size=x.shape[-3:], mode="nearest"))
+        y = act(dec.fine(y)) + y
+        return dec.logit(y).flatten(1)
+
+    weights = [dec.stem.weight, dec.up.weight, dec.down.weight]
+    expected = plain()
+    expected_grads = torch.autograd.grad(expected.square().sum(), weights)
+    logits, _ = dec(emb, readout, flags, cond)
+    grads = torch.autograd.grad(logits.square().sum(), weights)
+    torch.testing.assert_close(logits, expected, atol=1e-5, rtol=1e-4)
+    for g, e in zip(grads, expected_grads):
+        torch.testing.assert_close(g, e, atol=1e-4, rtol=1e-4)
+    assert expected.std() > 1e-3
+
+
 @pytest.mark.parametrize("scope", ["input", "encoder"])
 def test_mask_scope_decides_whether_the_local_decoder_sees_hidden_patches(scope):
     """A hidden patch's content reaches the translation logits with mask_scope "encoder" only."""
