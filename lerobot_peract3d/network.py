@@ -18,8 +18,8 @@ encode -> decode -> local -> heads.
   kernel, reused at every pose: the role of PerAct's convolutional upsampler, at ~1/100 of its cost. It has no
   per-patch learned bias. A patch's in-patch offsets and its local feature come from an MLP over the U-Net's
   feature there plus a skip of the voxel content of its neighbour patches (+-local_skip_radius): sub-patch
-  precision from the handle's own voxels. `decoder="query"` keeps the earlier translation head (linear in the decoded query,
-  with the learned position embedding), for side-by-side measurement.
+  precision from the handle's own voxels. `decoder="query"` keeps the earlier translation head (linear in the
+  decoded query, with the learned position embedding), for side-by-side measurement.
 - heads: translation log p(voxel) = log_softmax over patches + log_softmax over the patch's 125 offsets, a
   proper distribution over all 10^6 voxels whose cross-entropy needs offsets at the target patch only. At
   inference offsets are computed at the `top_patches` most likely patches (all of them when None, e.g. for
