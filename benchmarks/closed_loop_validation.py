@@ -30,6 +30,8 @@ def main(argv=None) -> int:
     ap.add_argument("--jobs", type=int, default=2, help="lerobot-eval processes at once, one thread each")
     ap.add_argument("--out", type=Path, default=Path("outputs/closed_loop_validation"))
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--policy-arg", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a policy config field for every run, e.g. inference_shifts=3 (repeatable)")
     args = ap.parse_args(argv)
     if args.episodes > 20:
         print(f"note: seeds past {VALIDATION_SEED + 19} have no recorded validation demo (still not eval seeds)")
@@ -38,7 +40,8 @@ def main(argv=None) -> int:
              for i, c in enumerate(args.checkpoints)]
     with ThreadPoolExecutor(args.jobs) as pool:
         runs = {(n, c): pool.submit(evaluate, ckpt, c, args.episodes, args.out / n / c, seed=VALIDATION_SEED,
-                                    seed_offset=0, threads=1)
+                                    seed_offset=0, threads=1,
+                                    policy_args=tuple(args.policy_arg))
                 for n, ckpt in zip(names, args.checkpoints) for c in args.conditions}
     results = {}
     for n, ckpt in zip(names, args.checkpoints):
@@ -57,8 +60,9 @@ def main(argv=None) -> int:
         print(f"| {ckpt} | {row} | {r['average']:.1f} |")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"episodes": args.episodes, "seed": VALIDATION_SEED, "results": results},
-                                        indent=2))
+        summary = {"episodes": args.episodes, "seed": VALIDATION_SEED, "policy_args": args.policy_arg,
+                   "results": results}
+        args.json.write_text(json.dumps(summary, indent=2))
     return 0
 
 

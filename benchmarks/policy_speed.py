@@ -98,7 +98,8 @@ def _ours(args, queue) -> None:
     batch, single, t_data, source = _batches(args, n_batches=10)
     rss_imports = _rss_mb()
     torch.manual_seed(0)
-    policy = PerAct3DPolicy(PerAct3DConfig(device="cpu", reconstruction=args.reconstruction, decoder=args.decoder))
+    policy = PerAct3DPolicy(PerAct3DConfig(device="cpu", reconstruction=args.reconstruction, decoder=args.decoder,
+                                           inference_shifts=args.inference_shifts))
     opt = policy.config.get_optimizer_preset().build(policy.get_optim_params())  # what lerobot-train builds
 
     def train_step():
@@ -201,6 +202,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--reconstruction", default="masked", choices=["none", "full", "masked"])
     ap.add_argument("--decoder", default="local", choices=["local", "query"], help="peract3d's translation decoder")
+    ap.add_argument("--inference-shifts", type=int, default=1, help="select_action's shifted copies (1, 3 or 5)")
     default_ds = REPO / "data" / "open_drawer"
     ap.add_argument("--dataset", type=Path, default=default_ds if (default_ds / "meta").is_dir() else None,
                     help="recorded LeRobotDataset root (default data/open_drawer when it exists)")
@@ -215,7 +217,8 @@ def main() -> None:
     dense = None if args.skip_dense else _run(_dense, args)
     b = args.batch
     print(f"== peract3d vs dense PerAct-style baseline: {ours['threads']} torch thread(s), inputs: {ours['source']}")
-    print(f"   peract3d: {ours['params'] / 1e6:.2f} M params, 100^3 grid, reconstruction {args.reconstruction}, {args.decoder} decoder; "
+    print(f"   peract3d: {ours['params'] / 1e6:.2f} M params, 100^3 grid, reconstruction {args.reconstruction}, "
+          f"{args.decoder} decoder, inference_shifts {args.inference_shifts}; "
           + ("dense baseline skipped" if dense is None else
              f"dense: {dense['params'] / 1e6:.2f} M params, {args.dense_grid}^3 grid, action losses only"))
     rows = [("training step, batch %d" % b, f"{ours['train'] * 1e3:.0f} ms ({args.repeats} repeats)",

@@ -67,8 +67,9 @@ def run(cmd: list[str], log: Path, threads: int | None = None) -> None:
 
 
 def evaluate(checkpoint: Path, condition: str, episodes: int, out: Path, seed: int, seed_offset: int | None = None,
-             threads: int | None = None) -> list[bool]:
-    """Per-episode successes of one lerobot-eval run (reused if it already ran)."""
+             threads: int | None = None, policy_args: tuple[str, ...] = ()) -> list[bool]:
+    """Per-episode successes of one lerobot-eval run (reused if it already ran); policy_args ("KEY=VALUE")
+    override the checkpoint's policy config, as `--policy.KEY=VALUE`."""
     info = out / "eval_info.json"
     if not info.is_file():
         cmd = [str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--env.type=robosuite_drawer",
@@ -76,6 +77,7 @@ def evaluate(checkpoint: Path, condition: str, episodes: int, out: Path, seed: i
                "--policy.device=cpu", f"--seed={seed}", f"--output_dir={out}"]
         if seed_offset is not None:
             cmd.append(f"--env.seed_offset={seed_offset}")
+        cmd += [f"--policy.{a}" for a in policy_args]
         run(cmd, out.with_suffix(".log"), threads)
     metrics = json.loads(info.read_text())["per_task"][0]["metrics"]
     return [bool(s) for s in metrics["successes"]]

@@ -17,6 +17,7 @@ from lerobot_peract3d import schema
 
 RECONSTRUCTION_MODES = ("none", "full", "masked")
 MASK_SCOPES = ("input", "encoder", "reconstruction")
+INFERENCE_SHIFTS = (1, 3, 5)  # select_action's copies of the scene: odd, so the median is one of them
 
 
 @OptimizerConfig.register_subclass("adamw_fused")
@@ -61,6 +62,10 @@ class PerAct3DConfig(PreTrainedConfig):
         local_hidden_dim: width of the local feature at a patch (offsets; rotation, gripper, collision).
         local_skip_radius: the offsets see the voxel content of the patches within this many patches.
         inference_patches: select_action computes in-patch offsets at this many most likely patches.
+        inference_shifts: select_action runs the network on this many copies of the scene (1, 3 or 5): the
+            first as observed, the others shifted by half a patch along every axis (corners of a tetrahedron).
+            The translation is the median of the copies' (shifted back), the other heads the argmax of their
+            summed log-probabilities. 1: one pass.
         reconstruction: "none" (PerAct), "full" or "masked" (the paper's rows).
         mask_ratio: fraction of patches hidden on a masked sample (paper: 0.8).
         mask_sample_fraction: fraction of a batch's samples that are masked (paper: 0.5).
@@ -120,6 +125,7 @@ class PerAct3DConfig(PreTrainedConfig):
     local_hidden_dim: int = 64  # the local feature at a patch (offsets, rotation/gripper/collision)
     local_skip_radius: int = 2  # the offsets see the voxel content of the patches within +-this many patches
     inference_patches: int = 8  # select_action computes in-patch offsets at this many most likely patches
+    inference_shifts: int = 1  # select_action's copies of the scene, shifted by half a patch (1, 3 or 5; 1: off)
 
     # objectives
     reconstruction: str = "masked"  # "none" (PerAct) | "full" | "masked"
@@ -171,6 +177,9 @@ class PerAct3DConfig(PreTrainedConfig):
             raise ValueError(f"decoder must be 'local' or 'query'; got {self.decoder!r}")
         if self.inference_patches < 1:
             raise ValueError(f"inference_patches must be at least 1; got {self.inference_patches}")
+        if self.inference_shifts not in INFERENCE_SHIFTS:
+            raise ValueError(f"inference_shifts must be one of {INFERENCE_SHIFTS} (an odd count, for the median); "
+                             f"got {self.inference_shifts}")
         if self.n_obs_steps != 1:
             raise ValueError(f"peract3d uses the current frame only: n_obs_steps must be 1, got {self.n_obs_steps}")
         for name in ("occupancy_class_weight", "patch_occupancy_class_weight"):

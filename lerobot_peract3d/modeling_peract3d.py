@@ -108,12 +108,30 @@ class PerAct3DPolicy(PreTrainedPolicy):
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
-        """(B, 9) next keyframe action: argmax of every head; translation = centre of the best voxel."""
+        """(B, 9) next keyframe action: argmax of every head; translation = centre of the best voxel.
+
+        With inference_shifts K > 1 the K copies of the scene run as one batch: a sub-patch shift changes which
+        patch and offset a point falls in, so the copies err differently, and their median translation drops
+        a copy's outlier (measured on the validation demos: docs/results/inference_shifts.md)."""
         points, colors, valid, proprio, tasks = self._observation(batch)
-        vox = self.voxelizer(points, colors, valid)
-        out = self._run_network(vox, None, proprio, tasks, offset_patch=None, recon=False,
+        k, b = self.config.inference_shifts, points.shape[0]
+        shifts = self._view_shifts().to(points)  # (K, 3) metres
+        views = (points[None] + shifts[:, None, None]).flatten(0, 1)  # (K * B, N, 3), copy-major
+        vox = self.voxelizer(views, colors.repeat(k, 1, 1), valid.repeat(k, 1))
+        out = self._run_network(vox, None, proprio.repeat(k, 1), tasks * k, offset_patch=None, recon=False,
                                 top_patches=self.config.inference_patches)
-        return self._decode(out)
+        if k == 1:
+            return self._decode(out)
+        ijk = patch_major_to_ijk(out.best_voxel(), self.config.voxel_size, self.config.patch_size)  # (K * B, 3)
+        xyz = (self.codec.voxel_centre(ijk).view(k, b, 3) - shifts[:, None]).median(0).values  # (B, 3)
+
+        def vote(logits: Tensor) -> Tensor:  # (K * B, ..., n) -> (B, ...) argmax of the summed log-probabilities
+            return logits.log_softmax(-1).view(k, b, *logits.shape[1:]).sum(0).argmax(-1)
+
+        action = self.codec.decode(ijk[:b], vote(out.rotation), vote(out.gripper), vote(out.collision))
+        lo, hi = torch.tensor(self.config.scene_bounds, device=xyz.device).view(2, 3)
+        action[:, :3] = torch.minimum(torch.maximum(xyz, lo), hi)  # a border voxel shifted back stays inside
+        return action
 
     @torch.no_grad()
     def reconstruct(self, batch: dict[str, Tensor], hidden: Tensor | None = None) -> Reconstruction:
@@ -224,6 +242,12 @@ class PerAct3DPolicy(PreTrainedPolicy):
         return self.model(vox.patch_features, vox.patch_sample, vox.patch_id, visible, hidden, proprio, tasks,
                           offset_patch=offset_patch, top_patches=top_patches, occupancy=recon,
                           recon_rows=recon_rows)
+
+    def _view_shifts(self) -> Tensor:
+        """(K, 3) select_action's shifts, metres: zero, then half a patch along every axis with the signs of a
+        tetrahedron's corners (with 5 copies every axis is shifted both ways)."""
+        signs = torch.tensor([[0, 0, 0], [1, 1, 1], [-1, -1, 1], [-1, 1, -1], [1, -1, -1]], dtype=torch.float32)
+        return signs[: self.config.inference_shifts] * self.voxelizer.voxel_size() * (self.config.patch_size / 2)
 
     def _decode(self, out) -> Tensor:
         """Argmax of log p(voxel) over the voxels of the candidate patches, and of every other head."""

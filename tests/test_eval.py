@@ -61,12 +61,15 @@ def test_train_with_in_training_eval_then_lerobot_eval(recorded_dataset, tmp_pat
     val = tmp_path / "validation"
     ckpt = out / "checkpoints" / "last" / "pretrained_model"
     assert closed_loop_validation.main([str(ckpt), "--episodes", "1", "--conditions", "open_drawer", "--out",
-                                        str(val), "--json", str(val / "results.json")]) == 0
+                                        str(val), "--json", str(val / "results.json"),
+                                        "--policy-arg", "inference_shifts=3"]) == 0
     result = json.loads((val / "results.json").read_text())
     (cell,) = result["results"][str(ckpt)]["cells"].values()
     assert cell["episodes"] == 1 and result["seed"] == VALIDATION_SEED
+    assert result["policy_args"] == ["inference_shifts=3"]
     log = next(val.glob("*/open_drawer.log")).read_text()
     assert f"'seed': {VALIDATION_SEED}," in log and "'seed_offset': 0," in log  # lerobot-eval's config: not eval seeds
+    assert "'inference_shifts': 3," in log  # the override reached the policy lerobot-eval built
 
 
 @pytest.mark.slow

@@ -334,3 +334,32 @@ def test_mask_scope_reconstruction_trains_the_action_on_unmasked_samples_only():
     loss, info = policy(to_policy_batch([frame(seed=0)]))
     assert info["translation"] == 0.0 and info["rotation"] == 0.0 and info["occupancy"] > 0
     loss.backward()
+
+
+def test_shifted_copies_give_the_median_translation_and_summed_log_probs():
+    """inference_shifts=3: select_action runs the three shifted copies as one batch; its translation is the
+    coordinate-wise median of the copies' plain passes shifted back, and every other head the argmax of the
+    copies' summed log-probabilities. Even counts are refused (no single median)."""
+    policy = tiny_policy(inference_shifts=3).eval()
+    batch = to_policy_batch([frame(seed=0), frame(box_centre=(0.1, -0.1, 0.95), seed=1)])
+    got = policy.select_action(batch)  # (2, 9)
+    points, colors, valid, proprio, tasks = policy._observation(batch)
+    shifts = policy._view_shifts()
+    half_patch = policy.voxelizer.voxel_size() * policy.config.patch_size / 2
+    torch.testing.assert_close(shifts[1].abs(), half_patch)
+    xyz, logp = [], {"rotation": 0, "gripper": 0, "collision": 0}
+    for d in shifts:  # each copy as its own plain pass
+        out = policy._run_network(policy.voxelizer(points + d, colors, valid), None, proprio, tasks,
+                                  offset_patch=None, recon=False, top_patches=policy.config.inference_patches)
+        xyz.append(policy._decode(out)[:, :3] - d)
+        for head in logp:
+            logp[head] = logp[head] + getattr(out, head).log_softmax(-1)
+    xyz = torch.stack(xyz)  # (3, B, 3)
+    assert (xyz != xyz[:1]).any(), "the copies agree everywhere: the median is not exercised"
+    torch.testing.assert_close(got[:, :3], xyz.median(0).values)
+    expected = policy.codec.decode(torch.zeros(2, 3, dtype=torch.long), logp["rotation"].argmax(-1),
+                                   logp["gripper"].argmax(-1), logp["collision"].argmax(-1))
+    torch.testing.assert_close(got[:, 3:], expected[:, 3:])
+    for bad in (2, 4):
+        with pytest.raises(ValueError, match="inference_shifts must be one of"):
+            PerAct3DConfig(inference_shifts=bad)
