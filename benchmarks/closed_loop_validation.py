@@ -7,6 +7,8 @@ Runs `lerobot-eval` on each checkpoint for every condition, on the validation de
 (0-9) nor Table I's evaluation seeds (from 101000). The offline keyframe errors of `benchmarks.generalization`
 are cheaper, but a closed-loop episode also scores the states the policy's own errors lead to. Prints one row
 per checkpoint (success % per condition, its Wilson 95% interval, the average); `--json` writes them.
+`--policy-arg KEY=VALUE` overrides a policy config field in every run (`--policy.KEY=VALUE` of lerobot-eval),
+e.g. `inference_shifts=3`, to measure an inference setting on the same checkpoints.
 """
 
 from __future__ import annotations
