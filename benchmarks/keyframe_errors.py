@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 from collections import Counter
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -38,7 +39,7 @@ def step_errors(action: np.ndarray, expert: np.ndarray) -> dict:
             "gripper_ok": bool((action[7] >= 0.5) == (expert[7] >= 0.5))}
 
 
-def first_failure(steps: list[dict], names: tuple[str, ...] | list[str]) -> str | None:
+def first_failure(steps: list[dict], names: Sequence[str]) -> str | None:
     for i, e in enumerate(steps):
         what = [k for k, bad in (("position", e["position_cm"] > POSITION_TOLERANCE_CM),
                                  ("rotation", e["rotation_deg"] > ROTATION_TOLERANCE_DEG),

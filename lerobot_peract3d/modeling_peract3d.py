@@ -116,10 +116,11 @@ class PerAct3DPolicy(PreTrainedPolicy):
         points, colors, valid, proprio, tasks = self._observation(batch)
         k, b = self.config.inference_shifts, points.shape[0]
         shifts = self._view_shifts().to(points)  # (K, 3) metres
-        views = (points[None] + shifts[:, None, None]).flatten(0, 1)  # (K * B, N, 3), copy-major
-        vox = self.voxelizer(views, colors.repeat(k, 1, 1), valid.repeat(k, 1))
-        out = self._run_network(vox, None, proprio.repeat(k, 1), tasks * k, offset_patch=None, recon=False,
-                                top_patches=self.config.inference_patches)
+        if k > 1:  # the copies as one batch, copy-major: (K * B, ...)
+            points = (points[None] + shifts[:, None, None]).flatten(0, 1)  # (K * B, N, 3)
+            colors, valid, proprio, tasks = colors.repeat(k, 1, 1), valid.repeat(k, 1), proprio.repeat(k, 1), tasks * k
+        out = self._run_network(self.voxelizer(points, colors, valid), None, proprio, tasks, offset_patch=None,
+                                recon=False, top_patches=self.config.inference_patches)
         if k == 1:
             return self._decode(out)
         ijk = patch_major_to_ijk(out.best_voxel(), self.config.voxel_size, self.config.patch_size)  # (K * B, 3)
