@@ -119,13 +119,28 @@ def scoring_sets(train_ds, val_ds) -> tuple[list[dict], list[int], list[dict], l
             {k: np.stack(v) for k, v in targets.items()})
 
 
-def score_checkpoint(checkpoint: Path, out: Path | None, train_data: Path = TRAIN_DATA) -> dict:
+def load_policy(checkpoint: Path, policy_args: tuple[str, ...] = ()):
+    """A saved policy with `policy_args` ("KEY=VALUE") overriding its config, parsed as lerobot-eval parses
+    `--policy.KEY=VALUE`, so an offline score and a closed-loop one can run the same setting."""
+    import draccus
+    from lerobot.configs.policies import PreTrainedConfig
+
+    from lerobot_peract3d.modeling_peract3d import PerAct3DPolicy
+
+    try:
+        config = PreTrainedConfig.from_pretrained(checkpoint, cli_overrides=[f"--{a}" for a in policy_args])
+    except draccus.utils.ParsingError as e:  # its message hides the config's own error
+        raise ValueError(f"policy args {list(policy_args)} for {checkpoint}: {e.__cause__ or e}") from e
+    return PerAct3DPolicy.from_pretrained(checkpoint, config=config)
+
+
+def score_checkpoint(checkpoint: Path, out: Path | None, train_data: Path = TRAIN_DATA,
+                     policy_args: tuple[str, ...] = ()) -> dict:
     """Validation scores of a saved policy (table1 reports which checkpoint they would pick); `train_data` is
     the checkpoint's training set, whose targets give each prediction's distance to the nearest one."""
     from conversion.reader import open_dataset
-    from lerobot_peract3d.modeling_peract3d import PerAct3DPolicy
 
-    policy = PerAct3DPolicy.from_pretrained(checkpoint)
+    policy = load_policy(checkpoint, policy_args)
     _, _, val_rows, val_steps, targets = scoring_sets(open_dataset("local/open_drawer", train_data),
                                                       open_dataset("local/validation", VALIDATION_DATA))
     res = summarize(score(policy, val_rows, val_steps, targets))
@@ -248,6 +263,8 @@ def main(argv=None) -> int:
     ap.add_argument("--checkpoint", type=Path, default=None,
                     help="only score this pretrained_model folder on the validation demos (JSON to --json)")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--policy-arg", action="append", default=[], metavar="KEY=VALUE",
+                    help="with --checkpoint: override a policy config field, e.g. inference_shifts=1 (repeatable)")
     ap.add_argument("--train-data", type=Path, default=TRAIN_DATA,
                     help="the training demos (recorded with seeds 0-9 if missing, --drawer random)")
     ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
@@ -260,7 +277,7 @@ def main(argv=None) -> int:
     if unknown:
         ap.error(f"unknown variants {unknown}: define them with --variant NAME=JSON")
     if args.checkpoint:
-        score_checkpoint(args.checkpoint, args.json, args.train_data)
+        score_checkpoint(args.checkpoint, args.json, args.train_data, tuple(args.policy_arg))
         return 0
     if args.worker:
         args.decoder, args.json = args.worker, str(args.out / f"{args.worker}.json")

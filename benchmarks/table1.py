@@ -14,11 +14,16 @@
    at least 25 episodes per cell at budget 1, and prints a Markdown table laid out like the paper's with each
    cell's Wilson 95% interval and the paper's figure beside it; writes table1.json and table1.png.
 Every step is a real `conversion.record`, `lerobot-train` or `lerobot-eval` run; finished steps are reused.
+`--policy-arg KEY=VALUE` evaluates the same trained rows with a policy field overridden (e.g. inference_shifts=1):
+its evaluations and tables get their own names (`eval_<condition>_KEY=VALUE`, `table1_KEY=VALUE.json`).
+With `--jobs 2` every step runs on one thread and two run at once: while a row trains, the rows before it are
+evaluated.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import subprocess
@@ -53,32 +58,41 @@ def wilson(successes: int, n: int) -> tuple[float, float]:
     return 100 * float(ci.low), 100 * float(ci.high)
 
 
-def run(cmd: list[str], log: Path, threads: int | None = None) -> None:
-    """Run one CLI step, its output in `log`; fail loudly with the log's tail."""
+def run(cmd: list[str], log: Path, threads: int | None = None, slots: threading.Semaphore | None = None) -> None:
+    """Run one CLI step, its output in `log`; fail loudly with the log's tail. With `slots`, the step waits for
+    one (a core), so that steps started from several threads never run more processes than there are slots."""
     log.parent.mkdir(parents=True, exist_ok=True)
-    print(f"$ {' '.join(cmd)}", flush=True)
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     if threads is not None:
         env["OMP_NUM_THREADS"] = str(threads)
-    with open(log, "w") as f:
+    with slots or contextlib.nullcontext(), open(log, "w") as f:
+        print(f"$ {' '.join(cmd)}", flush=True)
         rc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=env).returncode
     if rc:
         raise RuntimeError(f"{cmd[0]} failed (exit {rc}); last lines of {log}:\n" + "".join(open(log).readlines()[-30:]))
 
 
 def evaluate(checkpoint: Path, condition: str, episodes: int, out: Path, seed: int, seed_offset: int | None = None,
-             threads: int | None = None, policy_args: tuple[str, ...] = ()) -> list[bool]:
-    """Per-episode successes of one lerobot-eval run (reused if it already ran); policy_args ("KEY=VALUE")
-    override the checkpoint's policy config, as `--policy.KEY=VALUE`."""
+             threads: int | None = None, policy_args: tuple[str, ...] = (),
+             slots: threading.Semaphore | None = None) -> list[bool]:
+    """Per-episode successes of one lerobot-eval run (reused if it already ran with the same policy_args);
+    policy_args ("KEY=VALUE") override the checkpoint's policy config, as `--policy.KEY=VALUE`."""
     info = out / "eval_info.json"
-    if not info.is_file():
+    args_file = out / "policy_args.json"
+    if info.is_file():
+        ran_with = json.loads(args_file.read_text()) if args_file.is_file() else []
+        if ran_with != list(policy_args):
+            raise RuntimeError(f"{out} holds a run with policy args {ran_with}, not {list(policy_args)}: "
+                               "remove it or pass another output folder")
+    else:
         cmd = [str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--env.type=robosuite_drawer",
                f"--env.task={condition}", f"--eval.n_episodes={episodes}", "--eval.batch_size=1",
                "--policy.device=cpu", f"--seed={seed}", f"--output_dir={out}"]
         if seed_offset is not None:
             cmd.append(f"--env.seed_offset={seed_offset}")
         cmd += [f"--policy.{a}" for a in policy_args]
-        run(cmd, out.with_suffix(".log"), threads)
+        run(cmd, out.with_suffix(".log"), threads, slots)
+        args_file.write_text(json.dumps(list(policy_args)))
     metrics = json.loads(info.read_text())["per_task"][0]["metrics"]
     return [bool(s) for s in metrics["successes"]]
 
@@ -107,7 +121,10 @@ def main(argv=None) -> int:
     ap.add_argument("--rows", nargs="+", default=list(ROWS), choices=list(ROWS))
     ap.add_argument("--conditions", nargs="+", default=list(CONDITIONS), choices=list(CONDITIONS))
     ap.add_argument("--jobs", type=int, default=2, choices=(1, 2),
-                    help="2: evaluate each row on one thread while the next trains on the other (2-core CPU)")
+                    help="2: two steps at once, one thread each (2-core CPU); 1: one step at a time, every thread")
+    ap.add_argument("--policy-arg", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a policy config field in every evaluation, e.g. inference_shifts=1 (repeatable); "
+                         "its evaluations go to their own folders, the trainings are shared")
     args = ap.parse_args(argv)
     start = time.perf_counter()
     eval_episodes = args.eval_episodes or max(2, round(25 * args.budget))
@@ -133,33 +150,52 @@ def main(argv=None) -> int:
     ensure_recorded(VALIDATION_DATA, "local/validation", VALIDATION_SEED, VALIDATION_DEMOS)
 
     results = {}
+    policy_args = tuple(args.policy_arg)
+    tag = "".join(f"_{a}" for a in policy_args)  # evaluations with other policy args go to other folders
+    # every training, evaluation and scoring step takes a slot (one core each with --jobs 2) and the rows run
+    # in threads, so the cores stay busy: while a row trains, the rows trained before it are evaluated
+    slots = threading.Semaphore(args.jobs)
+    threads = 1 if args.jobs > 1 else None
 
-    def evaluate_row(row: str, steps: int, workers: int = 1) -> None:
+    def step_eval(checkpoint: Path, condition: str, episodes: int, folder: Path, **kw) -> list[bool]:
+        return evaluate(checkpoint, condition, episodes, folder.with_name(folder.name + tag), threads=threads,
+                        policy_args=policy_args, slots=slots, **kw)
+
+    def train_and_evaluate_row(row: str) -> None:
         config_path, paper = ROWS[row]
         stem = Path(config_path).stem
-        checkpoints_dir = out / stem / "train" / "checkpoints"
+        steps = max(10, round(json.loads(Path(config_path).read_text())["steps"] * args.budget))
+        train_dir = out / stem / "train"
+        if not (train_dir / "checkpoints" / f"{steps:06d}").is_dir():
+            if train_dir.exists():
+                raise RuntimeError(f"{train_dir} holds an unfinished run: remove it or resume it with lerobot-train")
+            run([str(BIN / "lerobot-train"), f"--config_path={config_path}", f"--dataset.root={args.data}",
+                 f"--dataset.repo_id={REPO_ID}", f"--steps={steps}",
+                 f"--save_freq={max(5, steps // SELECTION_CHECKPOINTS)}", f"--output_dir={train_dir}"],
+                train_dir.with_suffix(".log"), threads, slots)
         # the paper's model selection: best success on the training episodes
-        candidates = sorted(p for p in checkpoints_dir.iterdir() if p.name.isdigit())
-        with ThreadPoolExecutor(workers) as pool:  # each lerobot-eval is its own process
-            runs = [pool.submit(evaluate, ckpt / "pretrained_model", "open_drawer", select_episodes,
-                                out / stem / f"select_{ckpt.name}", seed=train_seeds[0], seed_offset=0,
-                                threads=threads) for ckpt in candidates]
+        candidates = sorted(p for p in (train_dir / "checkpoints").iterdir() if p.name.isdigit())
+        with ThreadPoolExecutor(len(candidates)) as pool:  # each lerobot-eval is its own process, in a slot
+            runs = [pool.submit(step_eval, ckpt / "pretrained_model", "open_drawer", select_episodes,
+                                out / stem / f"select_{ckpt.name}", seed=train_seeds[0], seed_offset=0)
+                    for ckpt in candidates]
         scored = [(sum(r.result()), int(ckpt.name), ckpt) for r, ckpt in zip(runs, candidates)]
         best_success, best_step, best = max(scored)
         print(f"{row}: checkpoint step {best_step} chosen, {best_success}/{select_episodes} on training episodes "
               f"(of {[(s, n) for n, s, _ in scored]})", flush=True)
         # reported, not used: the checkpoint the validation seeds would pick, by closed-loop success on their
         # cabinet poses (as many episodes as the selection), then by the offline keyframe error on their demos
-        with ThreadPoolExecutor(workers) as pool:
-            val_runs = [pool.submit(evaluate, ckpt / "pretrained_model", "open_drawer", select_episodes,
+        with ThreadPoolExecutor(len(scored)) as pool:
+            val_runs = [pool.submit(step_eval, ckpt / "pretrained_model", "open_drawer", select_episodes,
                                     out / stem / f"validation_success_{ckpt.name}", seed=VALIDATION_SEED,
-                                    seed_offset=0, threads=threads) for _, _, ckpt in scored]
+                                    seed_offset=0) for _, _, ckpt in scored]
         validation = {}
         for (_, n, ckpt), val_run in zip(scored, val_runs):
-            js = out / stem / f"validation_{ckpt.name}.json"
+            js = out / stem / f"validation_{ckpt.name}{tag}.json"
             if not js.is_file():
                 run([sys.executable, "-m", "benchmarks.generalization", "--checkpoint", str(ckpt / "pretrained_model"),
-                     "--json", str(js), "--train-data", str(args.data)], js.with_suffix(".log"), threads)
+                     "--json", str(js), "--train-data", str(args.data)] + [f"--policy-arg={a}" for a in policy_args],
+                    js.with_suffix(".log"), threads, slots)
             validation[n] = {**json.loads(js.read_text())["all"], "successes": sum(val_run.result()),
                              "episodes": select_episodes}
         val_pick = max(validation, key=lambda n: (validation[n]["successes"], -validation[n]["position_cm_median"], n))
@@ -167,9 +203,9 @@ def main(argv=None) -> int:
               + ", ".join(f"{n}: {v['successes']}/{v['episodes']}, {v['position_cm_median']:.1f} cm"
                           for n, v in validation.items()) + ")", flush=True)
         cells = {}
-        with ThreadPoolExecutor(workers) as pool:  # each lerobot-eval is its own process
-            runs = {c: pool.submit(evaluate, best / "pretrained_model", c, eval_episodes, out / stem / f"eval_{c}",
-                                   seed=EVAL_SEED, threads=threads) for c in args.conditions}
+        with ThreadPoolExecutor(len(args.conditions)) as pool:
+            runs = {c: pool.submit(step_eval, best / "pretrained_model", c, eval_episodes, out / stem / f"eval_{c}",
+                                   seed=EVAL_SEED) for c in args.conditions}
         for condition in args.conditions:
             ok = runs[condition].result()
             lo, hi = wilson(sum(ok), len(ok))
@@ -180,47 +216,35 @@ def main(argv=None) -> int:
                         "selection": {str(n): s for s, n, _ in scored}, "validation_pick": val_pick,
                         "validation": {str(n): v for n, v in validation.items()}, "cells": cells}
 
-    # with --jobs 2, row i is evaluated (one thread) while row i+1 trains (one thread): on 2 cores that beats
-    # running each step on both, since a second torch thread buys only ~1.3x
-    threads = 1 if args.jobs > 1 else None
-    pending: list[threading.Thread] = []
-    for row in args.rows:
-        config_path, _ = ROWS[row]
-        cfg = json.loads(Path(config_path).read_text())
-        steps = max(10, round(cfg["steps"] * args.budget))
-        save_freq = max(5, steps // SELECTION_CHECKPOINTS)
-        train_dir = out / Path(config_path).stem / "train"
-        if not (train_dir / "checkpoints" / f"{steps:06d}").is_dir():
-            if train_dir.exists():
-                raise RuntimeError(f"{train_dir} holds an unfinished run: remove it or resume it with lerobot-train")
-            run([str(BIN / "lerobot-train"), f"--config_path={config_path}", f"--dataset.root={args.data}",
-                 f"--dataset.repo_id={REPO_ID}", f"--steps={steps}", f"--save_freq={save_freq}",
-                 f"--output_dir={train_dir}"], train_dir.with_suffix(".log"), threads)
-        while len(pending) >= args.jobs - 1 and pending:
-            pending.pop(0).join()
-        last = row == args.rows[-1]  # nothing trains beside the last row's evaluation: it gets every job
-        job = threading.Thread(target=evaluate_row, args=(row, steps, args.jobs if last else 1))
+    failures = {}
+
+    def row_job(row: str) -> None:
+        try:
+            train_and_evaluate_row(row)
+        except Exception as e:  # reported below, after the other rows finish
+            failures[row] = e
+
+    jobs = [threading.Thread(target=row_job, args=(row,)) for row in args.rows]
+    for job in jobs:  # started in row order, so the slots go to the rows' trainings first
         job.start()
-        if args.jobs > 1:
-            pending.append(job)
-        else:
-            job.join()
-    for job in pending:
+        time.sleep(0.5)
+    for job in jobs:
         job.join()
-    missing = [row for row in args.rows if row not in results]
-    if missing:
-        raise RuntimeError(f"evaluation failed for {missing}: see the lerobot-eval logs under {out}")
+    if failures:
+        raise RuntimeError("table1 failed for " + "; ".join(f"{row}: {e}" for row, e in failures.items()))
     results = {row: results[row] for row in args.rows}
 
     table = markdown(results, args.conditions)
     print("\n" + table)
-    summary = {"budget": args.budget, "eval_episodes_per_cell": eval_episodes, "train_seeds": train_seeds,
+    summary = {"budget": args.budget, "policy_args": list(policy_args), "eval_episodes_per_cell": eval_episodes,
+               "train_seeds": train_seeds,
                "selection_episodes": select_episodes, "seconds": round(time.perf_counter() - start), "rows": results}
     out.mkdir(parents=True, exist_ok=True)
-    (out / "table1.json").write_text(json.dumps(summary, indent=2))
-    (out / "table1.md").write_text(table + "\n")
-    plot(results, args.conditions, out / "table1.png")
-    print(f"\nwrote {out / 'table1.json'}, {out / 'table1.md'}, {out / 'table1.png'} "
+    written = [out / f"table1{tag}.{ext}" for ext in ("json", "md", "png")]
+    written[0].write_text(json.dumps(summary, indent=2))
+    written[1].write_text(table + "\n")
+    plot(results, args.conditions, written[2])
+    print(f"\nwrote {', '.join(map(str, written))} "
           f"({summary['seconds']} s)")
     return 0
 

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from benchmarks.table1 import check_demo_drawers, markdown, wilson
+from benchmarks.table1 import check_demo_drawers, evaluate, markdown, wilson
 from tiny_configs import RECORDED_REPO, RECORDED_SEEDS
 
 BIN = Path(sys.executable).parent
@@ -70,6 +70,19 @@ def test_train_with_in_training_eval_then_lerobot_eval(recorded_dataset, tmp_pat
     log = next(val.glob("*/open_drawer.log")).read_text()
     assert f"'seed': {VALIDATION_SEED}," in log and "'seed_offset': 0," in log  # lerobot-eval's config: not eval seeds
     assert "'inference_shifts': 3," in log  # the override reached the policy lerobot-eval built
+    # a finished evaluation is reused only with the policy args it ran with
+    folder = next(val.glob("*/open_drawer"))
+    assert evaluate(ckpt, "open_drawer", 1, folder, seed=VALIDATION_SEED, policy_args=("inference_shifts=3",)) == [
+        cell["successes"] == 1]
+    with pytest.raises(RuntimeError, match=r"policy args \['inference_shifts=3'\], not \[\]"):
+        evaluate(ckpt, "open_drawer", 1, folder, seed=VALIDATION_SEED)
+    # the offline scorer parses the same overrides the same way
+    from benchmarks.generalization import load_policy
+
+    assert load_policy(ckpt, ("inference_shifts=3",)).config.inference_shifts == 3
+    assert load_policy(ckpt).config.inference_shifts == 1
+    with pytest.raises(ValueError, match=r"inference_shifts=2.*must be one of \(1, 3, 5\)"):
+        load_policy(ckpt, ("inference_shifts=2",))
 
 
 @pytest.mark.slow

@@ -62,6 +62,7 @@ def test_table1_configs_parse_and_share_hyperparameters():
     masked = cfgs["masked_reconstruction"].policy
     assert (masked.mask_ratio, masked.mask_sample_fraction) == (0.8, 0.5)  # the paper's masking
     assert masked.mask_scope == "encoder"  # chosen on the validation seeds (README, Table I)
+    assert all(c.policy.inference_shifts == 3 for c in cfgs.values())  # chosen on the validation seeds too
 
 
 def test_configs_lr_schedule_spans_the_run_and_bad_fields_are_refused():
