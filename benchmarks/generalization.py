@@ -276,6 +276,8 @@ def main(argv=None) -> int:
     unknown = [d for d in args.decoders + ([args.worker] if args.worker else []) if d not in variants]
     if unknown:
         ap.error(f"unknown variants {unknown}: define them with --variant NAME=JSON")
+    if args.policy_arg and not args.checkpoint:
+        ap.error("--policy-arg applies to --checkpoint scoring only; a training run takes --override")
     if args.checkpoint:
         score_checkpoint(args.checkpoint, args.json, args.train_data, tuple(args.policy_arg))
         return 0

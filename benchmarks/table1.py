@@ -225,9 +225,8 @@ def main(argv=None) -> int:
             failures[row] = e
 
     jobs = [threading.Thread(target=row_job, args=(row,)) for row in args.rows]
-    for job in jobs:  # started in row order, so the slots go to the rows' trainings first
+    for job in jobs:  # a row asks for evaluation slots only after its training, so trainings go first
         job.start()
-        time.sleep(0.5)
     for job in jobs:
         job.join()
     if failures:
@@ -237,8 +236,8 @@ def main(argv=None) -> int:
     table = markdown(results, args.conditions)
     print("\n" + table)
     summary = {"budget": args.budget, "policy_args": list(policy_args), "eval_episodes_per_cell": eval_episodes,
-               "train_seeds": train_seeds,
-               "selection_episodes": select_episodes, "seconds": round(time.perf_counter() - start), "rows": results}
+               "train_seeds": train_seeds, "selection_episodes": select_episodes,
+               "seconds": round(time.perf_counter() - start), "rows": results}
     out.mkdir(parents=True, exist_ok=True)
     written = [out / f"table1{tag}.{ext}" for ext in ("json", "md", "png")]
     written[0].write_text(json.dumps(summary, indent=2))
