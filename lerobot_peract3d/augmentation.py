@@ -4,6 +4,11 @@ Per sample: translate by U(-t, t) m per axis and rotate about world z by a multi
 +-`yaw_deg`, about the keyframe gripper position (so the rotation moves the scene, not the target voxel).
 Candidates whose new action position leaves the grid are rejected; after `max_tries` rejections a sample is
 left as it is. Runs on the points' device, before voxelization.
+
+Colour augmentation (`color_augment`, not PerAct's): a sample is recoloured with probability `color_prob`, each
+world-aligned cell of `color_cell_m` getting its own per-channel gain and shift. The ten demos show one cabinet
+colour, so nothing in them tells the decoder that colour is not what finds the handle; recolouring the scene in
+patches of object-part size while leaving its geometry alone does.
 """
 
 from __future__ import annotations
@@ -25,10 +30,15 @@ class AugmentationParams:
     yaw_deg: float
     yaw_step_deg: float
     max_tries: int
+    color_prob: float
+    color_cell_m: float
+    color_gain: float
+    color_shift: float
 
     @classmethod
     def from_policy_config(cls, config) -> "AugmentationParams":
-        return cls(config.aug_translation_m, config.aug_yaw_deg, config.aug_yaw_step_deg, config.aug_max_tries)
+        return cls(config.aug_translation_m, config.aug_yaw_deg, config.aug_yaw_step_deg, config.aug_max_tries,
+                   config.aug_color_prob, config.aug_color_cell_m, config.aug_color_gain, config.aug_color_shift)
 
 
 def se3_augment(points: Tensor, action: Tensor, bounds, params: AugmentationParams,
@@ -56,3 +66,34 @@ def se3_augment(points: Tensor, action: Tensor, bounds, params: AugmentationPara
     new_action[:, :3] = pos + t_sel
     new_action[:, 3:7] = quat_multiply(yaw_quaternion(yaw_sel), quat)
     return new_points, new_action
+
+
+def color_augment(points: Tensor, colors: Tensor, bounds, params: AugmentationParams,
+                  generator: torch.Generator | None = None) -> Tensor:
+    """points (B, N, 3) world metres, colors (B, N, 3) in [-1, 1] -> recoloured copy of colors.
+
+    In [0, 1] units a colour c becomes clamp(g c + s, 0, 1) with g ~ U(1 - gain, 1 + gain), s ~ U(-shift, shift)
+    per channel and per cell; `color_cell_m` <= 0 means one cell, one transform per sample."""
+    b, dev, dt = points.shape[0], points.device, colors.dtype
+    lo = torch.tensor(bounds[:3], device=dev, dtype=points.dtype)
+    hi = torch.tensor(bounds[3:], device=dev, dtype=points.dtype)
+    per_axis = (((hi - lo) / params.color_cell_m).ceil().long().clamp(min=1) if params.color_cell_m > 0
+                else torch.ones(3, dtype=torch.long, device=dev))  # (3,) cells per axis
+    cells = int(per_axis.prod())
+    apply = torch.rand(b, generator=generator, device=dev) < params.color_prob  # (B,)
+    gain = 1 + (torch.rand(b, cells, 3, generator=generator, device=dev) * 2 - 1) * params.color_gain  # (B, M, 3)
+    shift = (torch.rand(b, cells, 3, generator=generator, device=dev) * 2 - 1) * params.color_shift
+    out = colors.clone()
+    rows = apply.nonzero().flatten()  # (A,) the samples to recolour
+    if rows.numel():
+        if cells > 1:
+            ijk = ((points[rows] - lo) / params.color_cell_m).floor().long().clamp(min=0)
+            ijk = torch.minimum(ijk, per_axis - 1)  # (A, N, 3)
+            cell = (ijk[..., 0] * per_axis[1] + ijk[..., 1]) * per_axis[2] + ijk[..., 2]  # (A, N)
+        else:
+            cell = torch.zeros(rows.numel(), points.shape[1], dtype=torch.long, device=dev)
+        at = (cell + rows[:, None] * cells).flatten()  # (A N,) rows of the (B M, 3) tables
+        g = gain.reshape(-1, 3).to(dt).index_select(0, at).reshape(rows.numel(), -1, 3)  # (A, N, 3)
+        s = shift.reshape(-1, 3).to(dt).index_select(0, at).reshape(rows.numel(), -1, 3)
+        out[rows] = (g * (colors[rows] + 1) / 2 + s).clamp(0, 1) * 2 - 1
+    return out

@@ -61,6 +61,7 @@ class PerAct3DConfig(PreTrainedConfig):
         local_coarse_channels: conv channels at half that resolution (10 cm cells).
         local_hidden_dim: width of the local feature at a patch (offsets; rotation, gripper, collision).
         local_skip_radius: the offsets see the voxel content of the patches within this many patches.
+        local_readout_dim: width of the decoded latents' readout into the U-Net at each patch (None: local_channels).
         inference_patches: select_action computes in-patch offsets at this many most likely patches.
         inference_shifts: select_action runs the network on this many copies of the scene (1, 3 or 5): the
             first as observed, the others shifted by half a patch along every axis (corners of a tetrahedron).
@@ -80,6 +81,11 @@ class PerAct3DConfig(PreTrainedConfig):
         aug_translation_m: translation range per axis, metres (PerAct: 0.125).
         aug_yaw_deg, aug_yaw_step_deg: yaw range and step, degrees (PerAct: +-45 in 5-degree steps).
         aug_max_tries: draws before a sample is left unaugmented (PerAct resamples when the target leaves the grid).
+        aug_color_prob: probability a training sample is recoloured (0: off, PerAct's recipe); needs `augment`.
+        aug_color_cell_m: edge of the world-aligned cells that each get their own colour transform, metres
+            (<= 0: one transform per sample).
+        aug_color_gain, aug_color_shift: per-channel gain U(1 +- gain) and shift U(+-shift), in [0, 1] colour
+            units; the defaults take mid-grey anywhere from black to white.
         optimizer_lr, optimizer_weight_decay, optimizer_betas: AdamW (PerAct: LAMB, lr 5e-4, weight decay 1e-6).
         scheduler_warmup_steps, scheduler_decay_steps, scheduler_decay_lr: linear warm-up, then cosine decay
             (LeRobot's cosine_decay_with_warmup; warm-up 0 = constant lr as PerAct).
@@ -124,6 +130,7 @@ class PerAct3DConfig(PreTrainedConfig):
     local_coarse_channels: int = 32  # conv channels at half that resolution (10^3, 10 cm cells)
     local_hidden_dim: int = 64  # the local feature at a patch (offsets, rotation/gripper/collision)
     local_skip_radius: int = 2  # the offsets see the voxel content of the patches within +-this many patches
+    local_readout_dim: int | None = None  # the decoded latents' readout into the U-Net (None: local_channels)
     inference_patches: int = 8  # select_action computes in-patch offsets at this many most likely patches
     inference_shifts: int = 1  # select_action's copies of the scene, shifted by half a patch (1, 3 or 5; 1: off)
 
@@ -151,6 +158,10 @@ class PerAct3DConfig(PreTrainedConfig):
     aug_yaw_deg: float = 45.0
     aug_yaw_step_deg: float = 5.0
     aug_max_tries: int = 10
+    aug_color_prob: float = 0.0
+    aug_color_cell_m: float = 0.1
+    aug_color_gain: float = 0.5
+    aug_color_shift: float = 0.25
 
     # optimizer: PerAct uses LAMB, which torch lacks; AdamW with PerAct's lr and weight decay
     optimizer_lr: float = 5e-4
@@ -182,6 +193,13 @@ class PerAct3DConfig(PreTrainedConfig):
                              f"got {self.inference_shifts}")
         if self.n_obs_steps != 1:
             raise ValueError(f"peract3d uses the current frame only: n_obs_steps must be 1, got {self.n_obs_steps}")
+        if self.local_readout_dim is not None and self.local_readout_dim < 1:
+            raise ValueError(f"local_readout_dim must be at least 1 (or None); got {self.local_readout_dim}")
+        if not 0.0 <= self.aug_color_prob <= 1.0:
+            raise ValueError(f"aug_color_prob must be in [0, 1]; got {self.aug_color_prob}")
+        if self.aug_color_gain < 0 or self.aug_color_shift < 0:
+            raise ValueError(f"aug_color_gain and aug_color_shift must be >= 0; got {self.aug_color_gain}, "
+                             f"{self.aug_color_shift}")
         for name in ("occupancy_class_weight", "patch_occupancy_class_weight"):
             if not 0.0 < getattr(self, name) < 1.0:
                 raise ValueError(f"{name} must be in (0, 1); got {getattr(self, name)}")

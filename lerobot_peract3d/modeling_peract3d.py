@@ -2,7 +2,8 @@
 losses plus the paper's (masked) occupancy/RGB reconstruction.
 
 Data path inside the policy, all on the batch's device and batched over samples and cameras:
-  batch --observation.batch_to_points--> world points + colours (geometry) --(train: se3_augment)--> voxelizer
+  batch --observation.batch_to_points--> world points + colours (geometry)
+  --(train: se3_augment, then color_augment if aug_color_prob > 0)--> voxelizer
   --(train, "masked": random_patch_mask)--> network --> losses (forward) | argmax -> ActionCodec.decode (select_action)
 
 The batch contract (keys, shapes, units) is observation.py's: `batch_to_points` reads every observation;
@@ -21,7 +22,7 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 
 from lerobot_peract3d import schema
 from lerobot_peract3d.action_codec import ActionCodec
-from lerobot_peract3d.augmentation import AugmentationParams, se3_augment
+from lerobot_peract3d.augmentation import AugmentationParams, color_augment, se3_augment
 from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
 from lerobot_peract3d.losses import action_losses, occupancy_loss, rgb_loss, translation_loss
 from lerobot_peract3d.masking import random_patch_mask
@@ -175,6 +176,8 @@ class PerAct3DPolicy(PreTrainedPolicy):
         self.codec.check(action)
         if self.training and cfg.augment:
             points, action = se3_augment(points, action, cfg.scene_bounds, self.aug_params)
+            if cfg.aug_color_prob > 0:
+                colors = color_augment(points, colors, cfg.scene_bounds, self.aug_params)
         vox = self.voxelizer(points, colors, valid)
         hidden = None
         if self.training and cfg.reconstruction == "masked":

@@ -13,9 +13,9 @@ encode -> decode -> local -> heads.
   patches that need it, a refined feature for the per-voxel reconstruction heads (occupancy, RGB).
 - local (`decoder="local"`, the default): the translation decoder, a small FiLM-conditioned 3D conv U-Net over
   the 20^3 patch grid, fed with each patch's voxel content (occupancy + RGB of its 125 voxels, no absolute
-  coordinates) and a low-dimensional readout of the decoded latents. Its weights are shared over the grid and
-  its receptive field is +-6 patches (+-30 cm), so "a handle here means a pre-grasp two patches out" is one
-  kernel, reused at every pose: the role of PerAct's convolutional upsampler, at ~1/100 of its cost. It has no
+  coordinates) and a readout of the decoded latents (`local_readout_dim` wide). Its weights are shared over the
+  grid and its receptive field is +-6 patches (+-30 cm), so "a handle here means a pre-grasp two patches out" is
+  one kernel, reused at every pose: the role of PerAct's convolutional upsampler, at ~1/100 of its cost. It has no
   per-patch learned bias. A patch's in-patch offsets and its local feature come from an MLP over the U-Net's
   feature there plus a skip of the voxel content of its neighbour patches (+-local_skip_radius): sub-patch
   precision from the handle's own voxels. `decoder="query"` keeps the earlier translation head (linear in the
@@ -73,6 +73,7 @@ class NetworkConfig:
     local_coarse_channels: int
     local_hidden_dim: int
     local_skip_radius: int
+    local_readout_dim: int | None  # None: local_channels
     mask_scope: str  # "encoder": the local decoder also sees the patches hidden from the encoder
 
     @classmethod
@@ -211,10 +212,11 @@ class LocalDecoder(nn.Module):
     def __init__(self, cfg: NetworkConfig, cond_dim: int):
         super().__init__()
         p3, c, cc = cfg.patch**3, cfg.local_channels, cfg.local_coarse_channels
+        r = cfg.local_readout_dim or c
         self.n = cfg.grid // cfg.patch
         self.content_embed = nn.Linear(p3 * 4, c, bias=False)  # RGB + occupancy of a patch's voxels
-        self.readout = nn.Linear(cfg.token_dim, c)  # low-dimensional readout of the decoded latents
-        self.stem = nn.Conv3d(2 * c + 2, c, 1)  # + 2 flags: visible-occupied, hidden
+        self.readout = nn.Linear(cfg.token_dim, r)  # readout of the decoded latents
+        self.stem = nn.Conv3d(c + r + 2, c, 1)  # + 2 flags: visible-occupied, hidden
         self.down = nn.Conv3d(c, cc, 3, stride=2, padding=1)  # n^3 -> (n/2)^3: 10 cm cells
         self.mid = nn.ModuleList(nn.Conv3d(cc, cc, 3, padding=1) for _ in range(2))
         self.up = nn.Conv3d(cc, c, 1)
@@ -241,10 +243,10 @@ class LocalDecoder(nn.Module):
 
     def forward(self, emb: Tensor, readout: Tensor, flags: Tensor, cond: Tensor) -> tuple[Tensor, Tensor]:
         """emb (B, P^3, c) content embedding (`content_embed` of the voxels' occupancy + RGB, 0 where empty or
-        hidden), readout (B, P^3, c) `readout` of the decoded latents, flags (B, P^3, 2), cond (B, cond_dim) ->
+        hidden), readout (B, P^3, r) `readout` of the decoded latents, flags (B, P^3, 2), cond (B, cond_dim) ->
         patch logits (B, P^3), features (B, P^3, c)."""
         # the 1x1x1 stem as a linear map in patch-id order: the grid transpose then moves c channels, not 2c + 2
-        stem = self.stem.weight.flatten(1)  # (c, 2c + 2)
+        stem = self.stem.weight.flatten(1)  # (c, c + r + 2)
         x = F.linear(torch.cat([emb, readout, flags], -1), stem, self.stem.bias)  # (B, P^3, c)
         x = self.grid(x).contiguous()  # (B, c, n, n, n)
         films = iter(self._films(cond))
@@ -437,7 +439,7 @@ class PerAct3DNetwork(nn.Module):
         seen[patch_sample[rows], patch_id[rows]] = 1.0
         flags = torch.stack([seen, (dec.kind == 1).to(emb.dtype)], -1)  # (B, P^3, 2) content seen, hidden
         # readout(attn @ vo + out_bias) without building the (B, P^3, d) attention output
-        readout = dec.attn @ (dec.vo @ ld.readout.weight.T) + ld.readout(self.dec_out.bias)  # (B, P^3, c)
+        readout = dec.attn @ (dec.vo @ ld.readout.weight.T) + ld.readout(self.dec_out.bias)  # (B, P^3, r)
         patch_logits, feats = ld(emb, readout, flags, enc.cond)  # (B, P^3), (B, P^3, c)
         return Local(patch_logits=patch_logits, pooled=[feats.amax(1)],
                      features=lambda patches: ld.patch_features(feats, emb, patches))

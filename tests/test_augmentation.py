@@ -7,7 +7,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from lerobot_peract3d import schema
-from lerobot_peract3d.augmentation import AugmentationParams, se3_augment
+from lerobot_peract3d.augmentation import AugmentationParams, color_augment, se3_augment
 from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
 
 PERACT = AugmentationParams.from_policy_config(PerAct3DConfig(device="cpu"))  # PerAct's ranges
@@ -51,3 +51,39 @@ def test_no_valid_candidate_means_no_augmentation():
                                          generator=torch.Generator().manual_seed(0))
     torch.testing.assert_close(new_points, points)
     torch.testing.assert_close(new_action, action)
+
+
+COLOR = replace(PERACT, color_prob=1.0, color_cell_m=0.1, color_gain=0.5, color_shift=0.25)
+
+
+def test_color_augment_recolours_per_cell_and_leaves_the_range():
+    g = torch.Generator().manual_seed(0)
+    lo = torch.tensor(schema.WORKSPACE_BOUNDS[:3])
+    # 8 cells' centres, 50 points each, all with the same colour: one transform per cell
+    centres = lo + 0.05 + 0.1 * torch.tensor([[i, j, k] for i in (0, 3) for j in (0, 4) for k in (1, 5)])  # (8, 3)
+    points = (centres[:, None] + (torch.rand(8, 50, 3, generator=g) - 0.5) * 0.09).reshape(1, 400, 3)
+    colors = torch.full((1, 400, 3), 0.0)  # mid-grey in [-1, 1]
+    new = color_augment(points, colors, schema.WORKSPACE_BOUNDS, COLOR, generator=g).reshape(8, 50, 3)
+    assert (new.abs() <= 1).all()
+    torch.testing.assert_close(new, new[:, :1].expand_as(new))  # constant within a cell
+    assert (new[:, 0, None] - new[None, :, 0]).abs().amax(-1).sum() > 1.0  # different across cells
+    # from mid-grey, a channel moves by at most gain * 0.5 + shift = 0.5 in [0, 1] units (1.0 in [-1, 1])
+    assert new.abs().max() <= 1.0 and new.abs().max() > 0.2
+
+
+def test_color_augment_probability_zero_one_and_one_cell():
+    g = torch.Generator().manual_seed(1)
+    points = torch.tensor(schema.WORKSPACE_BOUNDS[:3]) + torch.rand(64, 30, 3, generator=g)
+    colors = torch.rand(64, 30, 3, generator=g) * 2 - 1
+    same = color_augment(points, colors, schema.WORKSPACE_BOUNDS, replace(COLOR, color_prob=0.0), generator=g)
+    torch.testing.assert_close(same, colors)
+    half = color_augment(points, colors, schema.WORKSPACE_BOUNDS, replace(COLOR, color_prob=0.5), generator=g)
+    changed = (half != colors).flatten(1).any(1)
+    assert 16 < int(changed.sum()) < 48  # about half the samples
+    # one cell: a single affine map per sample and channel, so colour order along a channel is kept
+    grey = torch.zeros(2, 30, 3)
+    one = color_augment(points[:2], grey, schema.WORKSPACE_BOUNDS, replace(COLOR, color_cell_m=0.0), generator=g)
+    torch.testing.assert_close(one, one[:, :1].expand_as(one))
+    a = color_augment(points, colors, schema.WORKSPACE_BOUNDS, COLOR, generator=torch.Generator().manual_seed(3))
+    b = color_augment(points, colors, schema.WORKSPACE_BOUNDS, COLOR, generator=torch.Generator().manual_seed(3))
+    torch.testing.assert_close(a, b)  # seeded -> deterministic

@@ -227,13 +227,13 @@ def test_local_decoder_is_shift_equivariant():
     k patches, away from the borders (where zero padding sees the shift). FiLM and weights are random."""
     torch.manual_seed(0)
     n, b = 40, 2  # a 40^3 patch grid, so that a +-10 patch interior is far from every border
-    cfg = tiny_network_config(voxel_size=5 * n, local_channels=4, local_coarse_channels=6)
+    cfg = tiny_network_config(voxel_size=5 * n, local_channels=4, local_coarse_channels=6, local_readout_dim=3)
     dec = LocalDecoder(cfg, cond_dim=8).eval()
     torch.nn.init.normal_(dec.film.weight, std=0.3)
     occupied = torch.zeros(b, n, n, n, 1)
     occupied[:, 16:21, 15:19, 17:20] = 1  # an object in the middle
     content = torch.rand(b, n, n, n, 4) * occupied  # the content embedding
-    readout = torch.randn(b, n, n, n, 4) * occupied
+    readout = torch.randn(b, n, n, n, 3) * occupied  # a readout narrower than the channels
     flags = torch.cat([occupied, torch.zeros_like(occupied)], -1)
     cond = torch.randn(b, 8)
     shift = (2, 4, -2)  # even along every axis: the half-resolution stage sees whole cells move

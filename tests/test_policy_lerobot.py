@@ -92,6 +92,23 @@ def test_train_step_and_select_action(dataset):
     torch.testing.assert_close(policy.select_action(env_pre(env_obs)), policy.select_action(pre(obs)))
 
 
+def test_colour_augmentation_recolours_training_scenes_only(dataset):
+    from lerobot_peract3d.observation import batch_to_points
+
+    cfg, policy, pre, post = build(dataset, aug_color_prob=1.0)
+    batch = pre(first_batch(dataset))
+    observed = batch_to_points(batch, cfg).colors  # (B, N, 3)
+    seen, voxelize = [], policy.voxelizer
+    policy.voxelizer = lambda points, colors, valid: seen.append(colors) or voxelize(points, colors, valid)
+    policy.train()
+    policy.forward(batch)
+    policy.eval()
+    policy.forward(batch)
+    changed = (seen[0] - observed).abs().amax(-1) > 1e-3  # (B, N)
+    assert changed.flatten(1).float().mean(1).min() > 0.5  # every sample recoloured (probability 1)
+    torch.testing.assert_close(seen[1], observed)  # never outside training
+
+
 def test_save_load_round_trip(dataset, tmp_path):
     cfg, policy, pre, post = build(dataset)
     policy.train()
