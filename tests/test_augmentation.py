@@ -80,7 +80,7 @@ def test_color_augment_probability_zero_one_and_one_cell():
     half = color_augment(points, colors, schema.WORKSPACE_BOUNDS, replace(COLOR, color_prob=0.5), generator=g)
     changed = (half != colors).flatten(1).any(1)
     assert 16 < int(changed.sum()) < 48  # about half the samples
-    # one cell: a single affine map per sample and channel, so colour order along a channel is kept
+    # one cell (color_cell_m <= 0): one transform per sample, so a uniform colour stays uniform
     grey = torch.zeros(2, 30, 3)
     one = color_augment(points[:2], grey, schema.WORKSPACE_BOUNDS, replace(COLOR, color_cell_m=0.0), generator=g)
     torch.testing.assert_close(one, one[:, :1].expand_as(one))
