@@ -4,7 +4,8 @@
     python -m benchmarks.table1 --budget 1      # the full run
 
 1. records 10 expert demos of `open_drawer` (random drawer, seeds from 0) unless the dataset is there, keeping
-   PerAct's replay: the keyframes and every 10th frame (`conversion.record --frames keyframes`);
+   PerAct's replay: the keyframes and every 10th frame (`conversion.record --frames keyframes`; `--frames
+   keyframes-en-route` leaves out the replay frames already at their next keyframe);
 2. trains each row with its `configs/` file (same seed and budget): PerAct (no reconstruction), full and masked
    reconstruction; `--budget` scales the configs' steps;
 3. picks each row's checkpoint as the paper did, by success on the *training* episodes (the recorded seeds,
@@ -36,7 +37,7 @@ from pathlib import Path
 from scipy.stats import binomtest
 
 from lerobot_peract3d.cards import PAPER_TABLE_I
-from lerobot_peract3d.schema import CONDITIONS, DRAWER_MODES
+from lerobot_peract3d.schema import CONDITIONS, DRAWER_MODES, DRAWERS, EVAL_SEED_OFFSET
 
 ROWS = {  # row name -> (config file, the paper's Table I row)
     PAPER_TABLE_I[mode][0]: (f"configs/{stem}.json", PAPER_TABLE_I[mode][1])
@@ -97,6 +98,28 @@ def evaluate(checkpoint: Path, condition: str, episodes: int, out: Path, seed: i
     return [bool(s) for s in metrics["successes"]]
 
 
+def per_drawer(successes: dict[str, list[bool]], first_seed: int) -> dict[str, dict]:
+    """Successes per target drawer, pooled over the conditions; episode i of a condition has seed
+    first_seed + i, and that seed draws its drawer. Table I's failures gather on one drawer, which a condition's
+    own 25 episodes (8-9 of each drawer) show too faintly."""
+    from lerobot_peract3d.sim.world import draw_episode
+
+    pooled: dict[str, list[bool]] = {}
+    for condition, ok in successes.items():
+        for i, s in enumerate(ok):
+            pooled.setdefault(draw_episode(first_seed + i, condition).drawer, []).append(bool(s))
+    return {d: {"successes": sum(pooled[d]), "episodes": len(pooled[d])} for d in DRAWERS if d in pooled}
+
+
+def drawer_table(results: dict) -> str:
+    """Markdown: one row per results entry, successes per target drawer (its "per_drawer")."""
+    lines = ["| model | " + " | ".join(DRAWERS) + " |", "|" + "---|" * (len(DRAWERS) + 1)]
+    for row, r in results.items():
+        cells = [f"{v['successes']}/{v['episodes']}" if (v := r["per_drawer"].get(d)) else "-" for d in DRAWERS]
+        lines.append(f"| {row} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def check_demo_drawers(data: Path, drawer: str) -> None:
     """The recorded demos' drawers must be the ones `--drawer` gives their seeds: a dataset recorded another way
     would train every row on other demos than the command says."""
@@ -118,6 +141,9 @@ def main(argv=None) -> int:
     ap.add_argument("--data", type=Path, default=Path("data/open_drawer_keyframes"))
     ap.add_argument("--drawer", default="random", choices=list(DRAWER_MODES),
                     help="how the demos' drawers are chosen, if --data must be recorded (conversion.record --drawer)")
+    ap.add_argument("--frames", default="keyframes", choices=("keyframes", "keyframes-en-route"),
+                    help="the demos' stored frames, if --data must be recorded (conversion.record --frames); "
+                         "keyframes-en-route leaves out the replay frames already at their next keyframe")
     ap.add_argument("--rows", nargs="+", default=list(ROWS), choices=list(ROWS))
     ap.add_argument("--conditions", nargs="+", default=list(CONDITIONS), choices=list(CONDITIONS))
     ap.add_argument("--jobs", type=int, default=2, choices=(1, 2),
@@ -134,14 +160,14 @@ def main(argv=None) -> int:
     if not (args.data / "meta" / "info.json").is_file():
         run([sys.executable, "-m", "conversion.record", "--repo-id", REPO_ID, "--root", str(args.data),
              "--episodes", str(DEMOS), "--condition", "open_drawer", "--drawer", args.drawer, "--seed", "0",
-             "--frames", "keyframes", "--every", str(DEMO_AUGMENTATION_EVERY)], out / "record.log")
+             "--frames", args.frames, "--every", str(DEMO_AUGMENTATION_EVERY)], out / "record.log")
     from conversion.reader import recorded_seeds
     from conversion.reader import frame_selection
 
-    if frame_selection(args.data) != ("keyframes", DEMO_AUGMENTATION_EVERY):
-        raise RuntimeError(f"{args.data} was recorded with frames {frame_selection(args.data)}; the configs train on "
-                           f"PerAct's replay (--frames keyframes --every {DEMO_AUGMENTATION_EVERY}): remove it or "
-                           "pass another --data")
+    if frame_selection(args.data) != (args.frames, DEMO_AUGMENTATION_EVERY):
+        raise RuntimeError(f"{args.data} was recorded with frames {frame_selection(args.data)}, not --frames "
+                           f"{args.frames} --every {DEMO_AUGMENTATION_EVERY}: remove it, pass another --data, or "
+                           "pass the --frames it was recorded with")
 
     check_demo_drawers(args.data, args.drawer)
     train_seeds = recorded_seeds(args.data)
@@ -202,19 +228,20 @@ def main(argv=None) -> int:
         print(f"{row}: the validation seeds would pick step {val_pick} ("
               + ", ".join(f"{n}: {v['successes']}/{v['episodes']}, {v['position_cm_median']:.1f} cm"
                           for n, v in validation.items()) + ")", flush=True)
-        cells = {}
+        cells, by_condition = {}, {}
         with ThreadPoolExecutor(len(args.conditions)) as pool:
             runs = {c: pool.submit(step_eval, best / "pretrained_model", c, eval_episodes, out / stem / f"eval_{c}",
                                    seed=EVAL_SEED) for c in args.conditions}
         for condition in args.conditions:
-            ok = runs[condition].result()
+            ok = by_condition[condition] = runs[condition].result()
             lo, hi = wilson(sum(ok), len(ok))
             cells[condition] = {"successes": sum(ok), "episodes": len(ok), "pc_success": 100 * sum(ok) / len(ok),
                                 "wilson95": [round(lo, 1), round(hi, 1)],
                                 "paper": paper[CONDITIONS.index(condition)]}
         results[row] = {"config": config_path, "steps": steps, "chosen_step": best_step,
                         "selection": {str(n): s for s, n, _ in scored}, "validation_pick": val_pick,
-                        "validation": {str(n): v for n, v in validation.items()}, "cells": cells}
+                        "validation": {str(n): v for n, v in validation.items()}, "cells": cells,
+                        "per_drawer": per_drawer(by_condition, EVAL_SEED_OFFSET + EVAL_SEED)}
 
     failures = {}
 
@@ -263,6 +290,9 @@ def markdown(results: dict, conditions: list[str]) -> str:
                      f" | {sum(ours) / len(ours):.1f} (paper {sum(theirs) / len(theirs):.1f}) |")
     n = next(iter(results.values()))["cells"][conditions[0]]["episodes"] if results else 0
     lines.append(f"\nSuccess %, {n} episodes per cell, [Wilson 95% interval], the paper's Table I figure in brackets.")
+    if all("per_drawer" in r for r in results.values()):
+        lines += ["", "Successes by the episode's target drawer, pooled over the conditions:", "",
+                  drawer_table(results)]
     return "\n".join(lines)
 
 

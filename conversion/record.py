@@ -36,7 +36,8 @@ from lerobot_peract3d import schema
 from lerobot_peract3d.keyframes import next_keyframe_index
 
 MAX_ATTEMPTS_PER_EPISODE = 5
-FRAME_MODES = ("all", "keyframes")
+FRAME_MODES = ("all", "keyframes", "keyframes-en-route")
+KEYFRAME_MODES = FRAME_MODES[1:]  # the modes that keep every --every-th frame
 
 
 class RecordError(ValueError):
@@ -56,9 +57,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--seed", type=int, default=0, help="first episode seed (each attempt uses the next one)")
     ap.add_argument("--resume", action="store_true", help="append to the dataset at --root")
     ap.add_argument("--frames", choices=FRAME_MODES, default="all",
-                    help="all: every control step; keyframes: PerAct's replay, the keyframes plus every --every-th frame")
+                    help="all: every control step; keyframes: PerAct's replay, the keyframes plus every --every-th "
+                         "frame; keyframes-en-route: the same without the replay frames that already hold their "
+                         "next keyframe's pose and gripper (a 'stay' action)")
     ap.add_argument("--every", type=int, default=10,
-                    help="with --frames keyframes: also keep every N-th frame (PerAct's demo augmentation)")
+                    help="with --frames keyframes(-en-route): also keep every N-th frame (PerAct's demo augmentation)")
     ap.add_argument("--video", action="store_true", help="store RGB as video (depth stays lossless float32 images)")
     ap.add_argument("--push-to-hub", action="store_true", help="push with LeRobot's push_to_hub when done")
     ap.add_argument("--private", action="store_true", help="with --push-to-hub: make the Hub repo private")
@@ -122,7 +125,7 @@ def _check_resumable(args: argparse.Namespace) -> None:
             + "\nIts files disagree after an interrupted write or a deleted file. Record into a new --root, or "
             "restore the listed files; LeRobot's tools cannot open it either until then.")
     kept = frame_selection(root)
-    if kept != (args.frames, args.every if args.frames == "keyframes" else None):
+    if kept != (args.frames, args.every if args.frames in KEYFRAME_MODES else None):
         raise RecordError(f"--resume: {root} keeps frames {kept}; pass --frames {kept[0]}"
                           + (f" --every {kept[1]}" if kept[1] else ""))
 
@@ -146,18 +149,23 @@ def check_writable(folder: Path) -> None:
 
 
 def kept_frames(demo, frames: str, every: int) -> list[int]:
-    """Frame indices to store: all, or PerAct's replay (the first frame, every keyframe, every N-th frame).
+    """Frame indices to store: all, or PerAct's replay (the first frame, every keyframe, every N-th frame), or
+    that replay without the frames that have already arrived at their next keyframe (Demo.arrived_frames).
 
     Evaluation observes the arm at rest at a keyframe; with all frames, ~95% of the rows are mid-motion and the
     settled rows just before a keyframe look like the keyframe itself but target it instead of the next one.
     """
     if frames == "all":
         return list(range(demo.num_frames))
-    return sorted({0, *demo.keyframes, *range(0, demo.num_frames, every)})
+    keep = sorted({0, *demo.keyframes, *range(0, demo.num_frames, every)})
+    if frames == "keyframes-en-route":
+        arrived = demo.arrived_frames()
+        keep = [t for t in keep if not arrived[t]]
+    return keep
 
 
 def write_metadata(root: Path, use_videos: bool, frames: str = "all", every: int | None = None) -> None:
-    meta = {"frames": frames, "every": every if frames == "keyframes" else None, "schema": SCHEMA_NAME, "version": SCHEMA_VERSION, "workspace_bounds": list(schema.WORKSPACE_BOUNDS),
+    meta = {"frames": frames, "every": every if frames in KEYFRAME_MODES else None, "schema": SCHEMA_NAME, "version": SCHEMA_VERSION, "workspace_bounds": list(schema.WORKSPACE_BOUNDS),
             "cameras": list(schema.CAMERAS), "conditions": list(schema.CONDITIONS), "drawers": list(schema.DRAWERS),
             "rgb_video": use_videos, "depth_unit": "m", "extrinsics": "camera-to-world, OpenCV axes, row-major 4x4",
             "intrinsics": "row-major 3x3, pixel (u, v) = (column, row)"}

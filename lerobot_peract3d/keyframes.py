@@ -73,6 +73,26 @@ def find_keyframes(joint_vel: np.ndarray, gripper_open: np.ndarray, eef_pos: np.
     return merged
 
 
+def arrived_frames(keyframes: list[int], gripper_open: np.ndarray, eef_pos: np.ndarray,
+                   eef_quat: np.ndarray) -> np.ndarray:
+    """(T,) bool: frames, other than the first and the keyframes, that already hold their next keyframe's pose
+    (within MERGE_POS_M and MERGE_ROT_RAD) and gripper state.
+
+    Their action is "stay where you are", the same no-action the merge rule drops, and they look like the
+    keyframe they precede while that one targets the keyframe after it. A slow or wobbly arrival (the arm near
+    its reach, e.g. at a top drawer) makes many of them: PerAct's every-N-th replay frames then teach a policy to
+    stop short."""
+    grip = np.asarray(gripper_open).reshape(-1).astype(int)
+    n = len(grip)
+    nxt = next_keyframe_index(n, keyframes)
+    close = np.linalg.norm(eef_pos - eef_pos[nxt], axis=-1) < MERGE_POS_M  # (T,)
+    turned = np.array([_quat_angle(eef_quat[t], eef_quat[nxt[t]]) for t in range(n)])
+    out = close & (turned < MERGE_ROT_RAD) & (grip == grip[nxt])
+    out[0] = False
+    out[np.asarray(keyframes, dtype=int)] = False
+    return out
+
+
 def peract_time(keyframes_reached):
     """PerAct's time input, 1 - 2 k / K for k keyframes reached (capped at K = schema.MAX_KEYFRAMES): the one
     formula the recorder's states and the eval env's observations share. Scalar or array in, same out."""

@@ -150,7 +150,7 @@ def dataset_features(use_videos: bool = False, frames: str = "all", every: int |
     feats[STATE_KEY] = {"dtype": "float32", "shape": (STATE_DIM,), "names": list(STATE_NAMES)}
     feats[ACTION_KEY] = {"dtype": "float32", "shape": (ACTION_DIM,), "names": list(ACTION_NAMES)}
     feats[IS_KEYFRAME_KEY] = {"dtype": "int64", "shape": (1,), "names": None,
-                              "info": {"frames": frames, "every": every if frames == "keyframes" else None}}
+                              "info": {"frames": frames, "every": every if frames != "all" else None}}
     feats[SIM_TIME_KEY] = {"dtype": "float32", "shape": (1,), "names": None,
                            "info": {"unit": "s", "meaning": "simulation time of the frame (frame index / fps); "
                                     "timestamps count stored rows, which --frames keyframes thins"}}

@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from benchmarks.table1 import check_demo_drawers, evaluate, markdown, wilson
+from lerobot_peract3d import schema
 from tiny_configs import RECORDED_REPO, RECORDED_SEEDS
 
 BIN = Path(sys.executable).parent
@@ -66,6 +67,10 @@ def test_train_with_in_training_eval_then_lerobot_eval(recorded_dataset, tmp_pat
     result = json.loads((val / "results.json").read_text())
     (cell,) = result["results"][str(ckpt)]["cells"].values()
     assert cell["episodes"] == 1 and result["seed"] == VALIDATION_SEED
+    # seed 1000 draws the top drawer: the per-drawer split holds that one episode
+    assert result["results"][str(ckpt)]["per_drawer"] == {"top": {"successes": cell["successes"], "episodes": 1}}
+    with pytest.raises(SystemExit):  # training seeds are no validation seeds
+        closed_loop_validation.main([str(ckpt), "--first-seed", "5", "--episodes", "1", "--out", str(val)])
     assert result["policy_args"] == ["inference_shifts=3"]
     log = next(val.glob("*/open_drawer.log")).read_text()
     assert f"'seed': {VALIDATION_SEED}," in log and "'seed_offset': 0," in log  # lerobot-eval's config: not eval seeds
@@ -98,6 +103,26 @@ def test_seed_offset_replays_training_episodes_and_eval_seeds_are_apart():
     _, info = env.reset(seed=RECORDED_SEEDS[1])
     assert info["episode_seed"] >= 100_000
     env.close()
+
+
+def test_per_drawer_pools_conditions_by_the_drawer_each_seed_draws():
+    from benchmarks.table1 import per_drawer
+    from lerobot_peract3d.sim.world import draw_episode
+
+    first = 101000
+    ok = {"open_drawer": [True, False, True, True], "small_body": [False, False, True, True]}
+    got = per_drawer(ok, first)
+    want: dict[str, list[bool]] = {}
+    for c, runs in ok.items():
+        for i, s in enumerate(runs):
+            want.setdefault(draw_episode(first + i, c).drawer, []).append(s)
+    assert got == {d: {"successes": sum(v), "episodes": len(v)} for d, v in want.items()}
+    assert sum(v["episodes"] for v in got.values()) == 8 and sum(v["successes"] for v in got.values()) == 5
+    results = {"row": {"cells": {c: {"pc_success": 50.0, "wilson95": [10.0, 90.0], "paper": 0, "episodes": 4}
+                                 for c in ok}, "per_drawer": got}}
+    table = markdown(results, list(ok))
+    assert "target drawer" in table and "| row | " + " | ".join(
+        f"{got[d]['successes']}/{got[d]['episodes']}" if d in got else "-" for d in schema.DRAWERS) + " |" in table
 
 
 def test_table1_refuses_demos_recorded_with_another_drawer_mode(recorded_dataset):

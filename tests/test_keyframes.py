@@ -75,3 +75,28 @@ def test_gripper_change_in_the_initial_rest_is_still_a_keyframe():
     grip = np.ones(30)
     grip[3:] = 0  # the gripper closes before the arm moves
     assert 3 in find_keyframes(vel, grip)
+
+
+def test_arrived_frames_are_the_stays_before_a_keyframe():
+    """A frame already at its next keyframe's pose and gripper is "arrived"; the first frame, the keyframes,
+    frames still on their way and frames whose gripper differs from their keyframe's are not."""
+    from lerobot_peract3d.keyframes import arrived_frames
+
+    n = 12
+    pos = np.zeros((n, 3))
+    pos[:4, 0] = [0.0, 0.1, 0.2, 0.29]  # 0..3 approach the pose of keyframe 5
+    pos[4:6, 0] = 0.3  # 4 settled (arrived), 5 the keyframe
+    pos[6:, 0] = 0.3 + np.arange(1, 7) * 0.05  # then on to the last frame
+    quat = np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))
+    quat[4] = [0.0, 0.0, np.sin(np.deg2rad(1)), np.cos(np.deg2rad(1))]  # 2 deg off: still arrived
+    quat[3] = [0.0, 0.0, np.sin(np.deg2rad(10)), np.cos(np.deg2rad(10))]  # 20 deg off, 1 cm away: not arrived
+    grip = np.ones(n)
+    keyframes = [5, 11]
+    got = arrived_frames(keyframes, grip, pos, quat)
+    assert got.tolist() == [i == 4 for i in range(n)]
+    grip[4:6] = 0  # the gripper closes at 4: frame 4 holds keyframe 5's gripper state, so still arrived
+    assert arrived_frames(keyframes, grip, pos, quat)[4]
+    grip[4] = 1  # frame 4 open, its keyframe closed: the action changes the gripper, so it is no stay
+    assert not arrived_frames(keyframes, grip, pos, quat)[4]
+    pos[0] = pos[5]  # the first frame is always kept, even at rest on its keyframe
+    assert not arrived_frames(keyframes, np.ones(n), pos, quat)[0]

@@ -397,3 +397,27 @@ def test_lerobot_edit_dataset_output_still_opens_and_trains(recorded, tmp_path):
         loss.backward()
         opt.step()
         assert torch.isfinite(loss)
+
+
+@pytest.mark.slow
+def test_en_route_frames_leave_out_only_the_arrived_replay_frames(world):
+    """--frames keyframes-en-route keeps PerAct's replay less the frames that already hold their next keyframe's
+    pose and gripper: on the top-drawer training seed the arm settles slowly, so many replay frames are stays."""
+    from scipy.spatial.transform import Rotation
+
+    from lerobot_peract3d.keyframes import MERGE_POS_M, MERGE_ROT_RAD
+    from lerobot_peract3d.sim.demo import record_demo
+    from lerobot_peract3d.sim.world import draw_episode
+
+    demo = record_demo(world, draw_episode(RECORDED_SEEDS[1], "open_drawer", "random"), render=False)
+    assert demo.success and demo.episode.drawer == "top"
+    replay = record.kept_frames(demo, "keyframes", 10)
+    en_route = record.kept_frames(demo, "keyframes-en-route", 10)
+    arrived = demo.arrived_frames()
+    assert en_route == [t for t in replay if not arrived[t]] and len(en_route) < len(replay)
+    assert {0, *demo.keyframes} <= set(en_route)
+    actions = demo.frame_actions()
+    for t in set(en_route) - {0, *demo.keyframes}:  # each kept replay frame still has somewhere to go
+        far = np.linalg.norm(demo.states[t, :3] - actions[t, :3]) >= MERGE_POS_M
+        turn = (Rotation.from_quat(demo.states[t, 3:7]).inv() * Rotation.from_quat(actions[t, 3:7])).magnitude()
+        assert far or turn >= MERGE_ROT_RAD or demo.gripper_open[t] != actions[t, 7]

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from lerobot_peract3d.keyframes import find_keyframes, next_keyframe_index, peract_time
+from lerobot_peract3d.keyframes import arrived_frames, find_keyframes, next_keyframe_index, peract_time
 from lerobot_peract3d.schema import ACTION_DIM, STATE_SLICES
 from lerobot_peract3d.sim.cameras import CameraFrame
 from lerobot_peract3d.sim.expert import run_expert
@@ -48,6 +48,11 @@ class Demo:
 
     def keyframe_actions(self) -> np.ndarray:
         return np.stack([self.keyframe_action(k) for k in range(len(self.keyframes))])
+
+    def arrived_frames(self) -> np.ndarray:
+        """(T,) bool: the frames whose action is to stay where they are (keyframes.arrived_frames)."""
+        return arrived_frames(self.keyframes, self.gripper_open, self.states[:, STATE_SLICES["eef_pos"]],
+                              self.states[:, STATE_SLICES["eef_quat"]])
 
     def frame_actions(self) -> np.ndarray:
         """(T, 9): every frame's target is the next keyframe after it (PerAct's demo augmentation)."""
