@@ -101,7 +101,7 @@ def evaluate(checkpoint: Path, condition: str, episodes: int, out: Path, seed: i
 def per_drawer(successes: dict[str, list[bool]], first_seed: int) -> dict[str, dict]:
     """Successes per target drawer, pooled over the conditions; episode i of a condition has seed
     first_seed + i, and that seed draws its drawer. Table I's failures gather on one drawer, which a condition's
-    own 25 episodes (8-9 of each drawer) show too faintly."""
+    own 25 episodes (4 to 12 of each drawer on the eval seeds) show too faintly."""
     from lerobot_peract3d.sim.world import draw_episode
 
     pooled: dict[str, list[bool]] = {}
