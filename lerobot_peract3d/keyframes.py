@@ -80,8 +80,8 @@ def arrived_frames(keyframes: list[int], gripper_open: np.ndarray, eef_pos: np.n
 
     Their action is "stay where you are", the same no-action the merge rule drops, and they look like the
     keyframe they precede while that one targets the keyframe after it. A slow or wobbly arrival (the arm near
-    its reach, e.g. at a top drawer) makes many of them: PerAct's every-N-th replay frames then teach a policy to
-    stop short."""
+    its reach, e.g. at a top drawer) makes many of them among PerAct's every-N-th replay frames. Leaving them out
+    did not help on the validation seeds (docs/results/top_drawer.md), so the recorder keeps them by default."""
     grip = np.asarray(gripper_open).reshape(-1).astype(int)
     n = len(grip)
     nxt = next_keyframe_index(n, keyframes)
