@@ -17,6 +17,8 @@
 Every step is a real `conversion.record`, `lerobot-train` or `lerobot-eval` run; finished steps are reused.
 `--policy-arg KEY=VALUE` evaluates the same trained rows with a policy field overridden (e.g. inference_shifts=1):
 its evaluations and tables get their own names (`eval_<condition>_KEY=VALUE`, `table1_KEY=VALUE.json`).
+`--train-arg KEY=VALUE` trains every row with a policy field overridden (`lerobot-train --policy.KEY=VALUE`, e.g.
+aug_color_prob=0.5); a finished training is reused only if its saved config has that value.
 With `--jobs 2` every step runs on one thread and two run at once: while a row trains, the rows before it are
 evaluated.
 """
@@ -120,6 +122,30 @@ def drawer_table(results: dict) -> str:
     return "\n".join(lines)
 
 
+def parse_field_args(pairs: list[str], flag: str) -> dict[str, object]:
+    """KEY=VALUE pairs -> {key: value}, each value read as JSON where it parses (0.5, true) and as text otherwise."""
+    fields = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise ValueError(f"{flag} takes KEY=VALUE; got {pair!r}")
+        try:
+            fields[key] = json.loads(value)
+        except json.JSONDecodeError:
+            fields[key] = value
+    return fields
+
+
+def check_trained_with(checkpoint: Path, fields: dict[str, object]) -> None:
+    """A reused training must have been run with the `--train-arg` fields, or its row is not what the table says."""
+    config_file = checkpoint / "pretrained_model" / "config.json"
+    saved = json.loads(config_file.read_text())
+    other = {k: saved.get(k, "<missing>") for k, v in fields.items() if saved.get(k, "<missing>") != v}
+    if other:
+        raise RuntimeError(f"{config_file} was trained with {other}, not the --train-arg values "
+                           f"{ {k: fields[k] for k in other} }: remove its run or pass another --out")
+
+
 def check_demo_drawers(data: Path, drawer: str) -> None:
     """The recorded demos' drawers must be the ones `--drawer` gives their seeds: a dataset recorded another way
     would train every row on other demos than the command says."""
@@ -151,7 +177,13 @@ def main(argv=None) -> int:
     ap.add_argument("--policy-arg", action="append", default=[], metavar="KEY=VALUE",
                     help="override a policy config field in every evaluation, e.g. inference_shifts=1 (repeatable); "
                          "its evaluations go to their own folders, the trainings are shared")
+    ap.add_argument("--train-arg", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a policy config field in every training, e.g. aug_color_prob=0.5 (repeatable)")
     args = ap.parse_args(argv)
+    try:
+        train_fields = parse_field_args(args.train_arg, "--train-arg")
+    except ValueError as e:
+        ap.error(str(e))
     start = time.perf_counter()
     eval_episodes = args.eval_episodes or max(2, round(25 * args.budget))
     select_episodes = max(2, round(DEMOS * args.budget))
@@ -197,8 +229,9 @@ def main(argv=None) -> int:
                 raise RuntimeError(f"{train_dir} holds an unfinished run: remove it or resume it with lerobot-train")
             run([str(BIN / "lerobot-train"), f"--config_path={config_path}", f"--dataset.root={args.data}",
                  f"--dataset.repo_id={REPO_ID}", f"--steps={steps}",
-                 f"--save_freq={max(5, steps // SELECTION_CHECKPOINTS)}", f"--output_dir={train_dir}"],
-                train_dir.with_suffix(".log"), threads, slots)
+                 f"--save_freq={max(5, steps // SELECTION_CHECKPOINTS)}", f"--output_dir={train_dir}"]
+                + [f"--policy.{a}" for a in args.train_arg], train_dir.with_suffix(".log"), threads, slots)
+        check_trained_with(train_dir / "checkpoints" / f"{steps:06d}", train_fields)
         # the paper's model selection: best success on the training episodes
         candidates = sorted(p for p in (train_dir / "checkpoints").iterdir() if p.name.isdigit())
         with ThreadPoolExecutor(len(candidates)) as pool:  # each lerobot-eval is its own process, in a slot
@@ -262,8 +295,8 @@ def main(argv=None) -> int:
 
     table = markdown(results, args.conditions)
     print("\n" + table)
-    summary = {"budget": args.budget, "policy_args": list(policy_args), "eval_episodes_per_cell": eval_episodes,
-               "train_seeds": train_seeds, "selection_episodes": select_episodes,
+    summary = {"budget": args.budget, "policy_args": list(policy_args), "train_args": list(args.train_arg),
+               "eval_episodes_per_cell": eval_episodes, "train_seeds": train_seeds, "selection_episodes": select_episodes,
                "seconds": round(time.perf_counter() - start), "rows": results}
     out.mkdir(parents=True, exist_ok=True)
     written = [out / f"table1{tag}.{ext}" for ext in ("json", "md", "png")]

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from benchmarks.table1 import check_demo_drawers, evaluate, markdown, wilson
+from benchmarks.table1 import check_demo_drawers, check_trained_with, evaluate, markdown, parse_field_args, wilson
 from lerobot_peract3d import schema
 from tiny_configs import RECORDED_REPO, RECORDED_SEEDS
 
@@ -131,6 +131,26 @@ def test_table1_refuses_demos_recorded_with_another_drawer_mode(recorded_dataset
     check_demo_drawers(recorded_dataset, "random")
     with pytest.raises(RuntimeError, match=r"not --drawer cycle's \(seed: drawer \{8: 'middle'\}\)"):
         check_demo_drawers(recorded_dataset, "cycle")
+
+
+def test_table1_reuses_a_training_only_if_it_ran_with_the_train_args(tmp_path):
+    """`--train-arg aug_color_prob=0.5` must not be reported on rows that were trained without it."""
+    from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
+
+    assert parse_field_args(["aug_color_prob=0.5", "mask_scope=encoder", "augment=true"], "--train-arg") == {
+        "aug_color_prob": 0.5, "mask_scope": "encoder", "augment": True}
+    with pytest.raises(ValueError, match="--train-arg takes KEY=VALUE; got 'aug_color_prob'"):
+        parse_field_args(["aug_color_prob"], "--train-arg")
+    checkpoint = tmp_path / "checkpoints" / "002500"
+    (checkpoint / "pretrained_model").mkdir(parents=True)
+    PerAct3DConfig(aug_color_prob=0.5)._save_pretrained(checkpoint / "pretrained_model")
+    check_trained_with(checkpoint, {"aug_color_prob": 0.5})
+    check_trained_with(checkpoint, {})
+    with pytest.raises(RuntimeError, match=r"002500/pretrained_model/config.json was trained with "
+                                           r"\{'aug_color_prob': 0.5\}, not the --train-arg values \{'aug_color_prob': 0.0\}"):
+        check_trained_with(checkpoint, {"aug_color_prob": 0.0})
+    with pytest.raises(RuntimeError, match=r"\{'no_such_field': '<missing>'\}"):
+        check_trained_with(checkpoint, {"no_such_field": 1})
 
 
 def test_env_config_rejects_unknown_condition():
