@@ -29,7 +29,7 @@ import numpy as np
 
 from lerobot_peract3d.schema import EXPERT_KEYFRAME_NAMES
 
-TRAIN_DATA = Path("data/open_drawer_keyframes")  # table1's training demos
+TRAIN_DATA = Path("data/open_drawer_keyframes")  # the decoder comparison's demos: random drawers, as the paper drew them
 VALIDATION_DATA = Path("data/validation_keyframes")
 VALIDATION_SEED = 1000
 VALIDATION_DEMOS = 20

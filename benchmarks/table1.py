@@ -3,8 +3,9 @@
     python -m benchmarks.table1 --budget 0.05   # a quick run (minutes)
     python -m benchmarks.table1 --budget 1      # the full run
 
-1. records 10 expert demos of `open_drawer` (random drawer, seeds from 0) unless the dataset is there, keeping
-   PerAct's replay: the keyframes and every 10th frame (`conversion.record --frames keyframes`; `--frames
+1. records 10 expert demos of `open_drawer` (seeds from 0, the drawers in turn: `--drawer cycle`, chosen on the
+   validation seeds; `--drawer random` draws them as the paper did) unless the dataset is there, keeping PerAct's
+   replay: the keyframes and every 10th frame (`conversion.record --frames keyframes`; `--frames
    keyframes-en-route` leaves out the replay frames already at their next keyframe);
 2. trains each row with its `configs/` file (same seed and budget): PerAct (no reconstruction), full and masked
    reconstruction; `--budget` scales the configs' steps;
@@ -164,8 +165,8 @@ def main(argv=None) -> int:
     ap.add_argument("--budget", type=float, default=1.0, help="scales training steps and episodes (1 = full run)")
     ap.add_argument("--eval-episodes", type=int, default=None, help="episodes per cell (default max(2, 25 x budget))")
     ap.add_argument("--out", type=Path, default=Path("outputs/table1"))
-    ap.add_argument("--data", type=Path, default=Path("data/open_drawer_keyframes"))
-    ap.add_argument("--drawer", default="random", choices=list(DRAWER_MODES),
+    ap.add_argument("--data", type=Path, default=Path("data/open_drawer_cycle_keyframes"))
+    ap.add_argument("--drawer", default="cycle", choices=list(DRAWER_MODES),
                     help="how the demos' drawers are chosen, if --data must be recorded (conversion.record --drawer)")
     ap.add_argument("--frames", default="keyframes", choices=("keyframes", "keyframes-en-route"),
                     help="the demos' stored frames, if --data must be recorded (conversion.record --frames); "

@@ -11,7 +11,7 @@ rm -rf "$DATA" "$TRAIN" "$EVAL"
 
 echo "== 1/3 record $EPISODES expert demos"
 .venv/bin/python -m conversion.record --repo-id local/demo --root "$DATA" --episodes "$EPISODES" \
-  --condition open_drawer --drawer random --seed 0 --frames keyframes --every 10
+  --condition open_drawer --drawer cycle --seed 0 --frames keyframes --every 10
 
 echo "== 2/3 train peract3d (the masked-reconstruction row's config) for $STEPS steps"
 .venv/bin/lerobot-train --config_path=configs/masked_reconstruction.json --dataset.repo_id=local/demo \

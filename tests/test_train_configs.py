@@ -42,7 +42,7 @@ def test_table1_configs_parse_and_share_hyperparameters():
     for name, cfg in cfgs.items():
         assert isinstance(cfg.policy, PerAct3DConfig)
         assert cfg.policy.reconstruction == CONFIGS[name]
-        assert cfg.dataset.repo_id == "local/open_drawer" and cfg.dataset.root == "data/open_drawer_keyframes"
+        assert cfg.dataset.repo_id == "local/open_drawer" and cfg.dataset.root == "data/open_drawer_cycle_keyframes"
         assert cfg.dataset.depth_output_unit == "m"
         assert cfg.policy.device == "cpu" and cfg.policy.push_to_hub is False and cfg.wandb.enable is False
         assert cfg.num_workers in (0, 1) and cfg.env_eval_freq == 0
@@ -63,6 +63,7 @@ def test_table1_configs_parse_and_share_hyperparameters():
     assert (masked.mask_ratio, masked.mask_sample_fraction) == (0.8, 0.5)  # the paper's masking
     assert masked.mask_scope == "encoder"  # chosen on the validation seeds (README, Table I)
     assert all(c.policy.inference_shifts == 3 for c in cfgs.values())  # chosen on the validation seeds too
+    assert all(c.policy.aug_color_prob == 0.5 for c in cfgs.values())  # and so were colour augmentation and cycled demos
 
 
 def test_configs_lr_schedule_spans_the_run_and_bad_fields_are_refused():
