@@ -19,7 +19,8 @@ Every step is a real `conversion.record`, `lerobot-train` or `lerobot-eval` run;
 `--policy-arg KEY=VALUE` evaluates the same trained rows with a policy field overridden (e.g. inference_shifts=1):
 its evaluations and tables get their own names (`eval_<condition>_KEY=VALUE`, `table1_KEY=VALUE.json`).
 `--train-arg KEY=VALUE` trains every row with a policy field overridden (`lerobot-train --policy.KEY=VALUE`, e.g.
-aug_color_prob=0.5); a finished training is reused only if its saved config has that value.
+aug_color_prob=0.5); a finished training is reused only if its saved configs hold the row's config file's policy
+fields, those values and `--data`.
 With `--jobs 2` every step runs on one thread and two run at once: while a row trains, the rows before it are
 evaluated.
 """
@@ -137,14 +138,19 @@ def parse_field_args(pairs: list[str], flag: str) -> dict[str, object]:
     return fields
 
 
-def check_trained_with(checkpoint: Path, fields: dict[str, object]) -> None:
-    """A reused training must have been run with the `--train-arg` fields, or its row is not what the table says."""
-    config_file = checkpoint / "pretrained_model" / "config.json"
-    saved = json.loads(config_file.read_text())
+def check_trained_with(checkpoint: Path, fields: dict[str, object], data: Path) -> None:
+    """A reused training must have been run on `data` with the row's policy fields (its config file's, then the
+    `--train-arg` ones), or the row is not what the table says: a run of an older recipe is refused."""
+    model = checkpoint / "pretrained_model"
+    saved = json.loads((model / "config.json").read_text())
     other = {k: saved.get(k, "<missing>") for k, v in fields.items() if saved.get(k, "<missing>") != v}
     if other:
-        raise RuntimeError(f"{config_file} was trained with {other}, not the --train-arg values "
-                           f"{ {k: fields[k] for k in other} }: remove its run or pass another --out")
+        raise RuntimeError(f"{model / 'config.json'} was trained with {other}, not the config file's and --train-arg "
+                           f"values {({k: fields[k] for k in other})}: remove its run or pass another --out")
+    trained_on = json.loads((model / "train_config.json").read_text())["dataset"]["root"]
+    if Path(trained_on) != Path(data):
+        raise RuntimeError(f"{model / 'train_config.json'} was trained on {trained_on}, not --data {data}: remove its "
+                           "run or pass another --out")
 
 
 def check_demo_drawers(data: Path, drawer: str) -> None:
@@ -232,7 +238,8 @@ def main(argv=None) -> int:
                  f"--dataset.repo_id={REPO_ID}", f"--steps={steps}",
                  f"--save_freq={max(5, steps // SELECTION_CHECKPOINTS)}", f"--output_dir={train_dir}"]
                 + [f"--policy.{a}" for a in args.train_arg], train_dir.with_suffix(".log"), threads, slots)
-        check_trained_with(train_dir / "checkpoints" / f"{steps:06d}", train_fields)
+        row_fields = {**json.loads(Path(config_path).read_text())["policy"], **train_fields}
+        check_trained_with(train_dir / "checkpoints" / f"{steps:06d}", row_fields, args.data)
         # the paper's model selection: best success on the training episodes
         candidates = sorted(p for p in (train_dir / "checkpoints").iterdir() if p.name.isdigit())
         with ThreadPoolExecutor(len(candidates)) as pool:  # each lerobot-eval is its own process, in a slot

@@ -133,24 +133,35 @@ def test_table1_refuses_demos_recorded_with_another_drawer_mode(recorded_dataset
         check_demo_drawers(recorded_dataset, "cycle")
 
 
-def test_table1_reuses_a_training_only_if_it_ran_with_the_train_args(tmp_path):
-    """`--train-arg aug_color_prob=0.5` must not be reported on rows that were trained without it."""
-    from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
+def test_table1_reuses_a_training_only_if_it_ran_with_its_recipe(tmp_path):
+    """A row trained with another recipe (no colour augmentation, other demos) must not be reported as this one."""
+    import draccus
+    from lerobot.configs.train import TrainPipelineConfig
 
     assert parse_field_args(["aug_color_prob=0.5", "mask_scope=encoder", "augment=true"], "--train-arg") == {
         "aug_color_prob": 0.5, "mask_scope": "encoder", "augment": True}
     with pytest.raises(ValueError, match="--train-arg takes KEY=VALUE; got 'aug_color_prob'"):
         parse_field_args(["aug_color_prob"], "--train-arg")
+    config_file = Path(__file__).parents[1] / "configs" / "masked_reconstruction.json"
+    with draccus.config_type("json"):  # what lerobot-train saves beside a checkpoint, from our config file
+        cfg = draccus.parse(TrainPipelineConfig, str(config_file), args=["--policy.aug_color_prob=0.25"])
     checkpoint = tmp_path / "checkpoints" / "002500"
-    (checkpoint / "pretrained_model").mkdir(parents=True)
-    PerAct3DConfig(aug_color_prob=0.5)._save_pretrained(checkpoint / "pretrained_model")
-    check_trained_with(checkpoint, {"aug_color_prob": 0.5})
-    check_trained_with(checkpoint, {})
+    model = checkpoint / "pretrained_model"
+    model.mkdir(parents=True)
+    cfg.policy._save_pretrained(model)
+    cfg._save_pretrained(model)
+    row = json.loads(config_file.read_text())["policy"]
+    data = Path(cfg.dataset.root)
+    check_trained_with(checkpoint, {**row, "aug_color_prob": 0.25}, data)
     with pytest.raises(RuntimeError, match=r"002500/pretrained_model/config.json was trained with "
-                                           r"\{'aug_color_prob': 0.5\}, not the --train-arg values \{'aug_color_prob': 0.0\}"):
-        check_trained_with(checkpoint, {"aug_color_prob": 0.0})
+                                           r"\{'aug_color_prob': 0.25\}, not the config file's and --train-arg values "
+                                           r"\{'aug_color_prob': 0.5\}"):
+        check_trained_with(checkpoint, row, data)
     with pytest.raises(RuntimeError, match=r"\{'no_such_field': '<missing>'\}"):
-        check_trained_with(checkpoint, {"no_such_field": 1})
+        check_trained_with(checkpoint, {"no_such_field": 1}, data)
+    with pytest.raises(RuntimeError, match=r"train_config.json was trained on data/open_drawer_cycle_keyframes, "
+                                           r"not --data data/open_drawer_keyframes"):
+        check_trained_with(checkpoint, {"aug_color_prob": 0.25}, Path("data/open_drawer_keyframes"))
 
 
 def test_env_config_rejects_unknown_condition():
