@@ -19,8 +19,8 @@ Every step is a real `conversion.record`, `lerobot-train` or `lerobot-eval` run;
 `--policy-arg KEY=VALUE` evaluates the same trained rows with a policy field overridden (e.g. inference_shifts=1):
 its evaluations and tables get their own names (`eval_<condition>_KEY=VALUE`, `table1_KEY=VALUE.json`).
 `--train-arg KEY=VALUE` trains every row with a policy field overridden (`lerobot-train --policy.KEY=VALUE`, e.g.
-aug_color_prob=0.5); a finished training is reused only if its saved configs hold the row's config file's policy
-fields, those values and `--data`.
+aug_color_prob=0.5); a finished training is reused only if its saved configs hold every policy field that its
+config file, `--train-arg` and the defaults give, and `--data`.
 With `--jobs 2` every step runs on one thread and two run at once: while a row trains, the rows before it are
 evaluated.
 """
@@ -124,33 +124,38 @@ def drawer_table(results: dict) -> str:
     return "\n".join(lines)
 
 
-def parse_field_args(pairs: list[str], flag: str) -> dict[str, object]:
-    """KEY=VALUE pairs -> {key: value}, each value read as JSON where it parses (0.5, true) and as text otherwise."""
-    fields = {}
-    for pair in pairs:
-        key, sep, value = pair.partition("=")
-        if not sep or not key:
-            raise ValueError(f"{flag} takes KEY=VALUE; got {pair!r}")
-        try:
-            fields[key] = json.loads(value)
-        except json.JSONDecodeError:
-            fields[key] = value
-    return fields
+FILLED_AT_TRAINING = ("input_features", "output_features")  # policy fields lerobot-train sets from the dataset
 
 
-def check_trained_with(checkpoint: Path, fields: dict[str, object], data: Path) -> None:
-    """A reused training must have been run on `data` with the row's policy fields (its config file's, then the
-    `--train-arg` ones), or the row is not what the table says: a run of an older recipe is refused."""
+def training_recipe(config_path: str, data: Path, train_args: list[str]):
+    """The TrainPipelineConfig lerobot-train builds from a row's file, `--data` and `--train-arg`, parsed by the same
+    draccus parser, so a bad KEY=VALUE is refused before anything runs."""
+    import draccus
+    from lerobot.configs.train import TrainPipelineConfig
+
+    import lerobot_peract3d.configuration_peract3d  # noqa: F401  (registers the "peract3d" policy type)
+
+    with draccus.config_type("json"):
+        return draccus.parse(TrainPipelineConfig, config_path,
+                             args=[f"--dataset.root={data}"] + [f"--policy.{a}" for a in train_args])
+
+
+def check_trained_with(checkpoint: Path, recipe) -> None:
+    """A reused training must have been run with the row's recipe (every policy field, and the demos), or the row
+    is not what the table says: a run of an older recipe is refused."""
+    import draccus
+
     model = checkpoint / "pretrained_model"
     saved = json.loads((model / "config.json").read_text())
-    other = {k: saved.get(k, "<missing>") for k, v in fields.items() if saved.get(k, "<missing>") != v}
+    expected = {k: v for k, v in draccus.encode(recipe.policy).items() if k not in FILLED_AT_TRAINING}
+    other = {k: saved.get(k, "<missing>") for k, v in expected.items() if saved.get(k, "<missing>") != v}
     if other:
-        raise RuntimeError(f"{model / 'config.json'} was trained with {other}, not the config file's and --train-arg "
-                           f"values {({k: fields[k] for k in other})}: remove its run or pass another --out")
+        raise RuntimeError(f"{model / 'config.json'} was trained with {other}, not this run's "
+                           f"{ {k: expected[k] for k in other} }: remove its run or pass another --out")
     trained_on = json.loads((model / "train_config.json").read_text())["dataset"]["root"]
-    if Path(trained_on) != Path(data):
-        raise RuntimeError(f"{model / 'train_config.json'} was trained on {trained_on}, not --data {data}: remove its "
-                           "run or pass another --out")
+    if Path(trained_on) != Path(recipe.dataset.root):
+        raise RuntimeError(f"{model / 'train_config.json'} was trained on {trained_on}, not --data "
+                           f"{recipe.dataset.root}: remove its run or pass another --out")
 
 
 def check_demo_drawers(data: Path, drawer: str) -> None:
@@ -187,10 +192,7 @@ def main(argv=None) -> int:
     ap.add_argument("--train-arg", action="append", default=[], metavar="KEY=VALUE",
                     help="override a policy config field in every training, e.g. aug_color_prob=0.5 (repeatable)")
     args = ap.parse_args(argv)
-    try:
-        train_fields = parse_field_args(args.train_arg, "--train-arg")
-    except ValueError as e:
-        ap.error(str(e))
+    recipes = {row: training_recipe(ROWS[row][0], args.data, args.train_arg) for row in args.rows}
     start = time.perf_counter()
     eval_episodes = args.eval_episodes or max(2, round(25 * args.budget))
     select_episodes = max(2, round(DEMOS * args.budget))
@@ -229,7 +231,7 @@ def main(argv=None) -> int:
     def train_and_evaluate_row(row: str) -> None:
         config_path, paper = ROWS[row]
         stem = Path(config_path).stem
-        steps = max(10, round(json.loads(Path(config_path).read_text())["steps"] * args.budget))
+        steps = max(10, round(recipes[row].steps * args.budget))
         train_dir = out / stem / "train"
         if not (train_dir / "checkpoints" / f"{steps:06d}").is_dir():
             if train_dir.exists():
@@ -238,8 +240,7 @@ def main(argv=None) -> int:
                  f"--dataset.repo_id={REPO_ID}", f"--steps={steps}",
                  f"--save_freq={max(5, steps // SELECTION_CHECKPOINTS)}", f"--output_dir={train_dir}"]
                 + [f"--policy.{a}" for a in args.train_arg], train_dir.with_suffix(".log"), threads, slots)
-        row_fields = {**json.loads(Path(config_path).read_text())["policy"], **train_fields}
-        check_trained_with(train_dir / "checkpoints" / f"{steps:06d}", row_fields, args.data)
+        check_trained_with(train_dir / "checkpoints" / f"{steps:06d}", recipes[row])
         # the paper's model selection: best success on the training episodes
         candidates = sorted(p for p in (train_dir / "checkpoints").iterdir() if p.name.isdigit())
         with ThreadPoolExecutor(len(candidates)) as pool:  # each lerobot-eval is its own process, in a slot

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from benchmarks.table1 import check_demo_drawers, check_trained_with, evaluate, markdown, parse_field_args, wilson
+from benchmarks.table1 import check_demo_drawers, check_trained_with, evaluate, markdown, training_recipe, wilson
 from lerobot_peract3d import schema
 from tiny_configs import RECORDED_REPO, RECORDED_SEEDS
 
@@ -133,35 +133,34 @@ def test_table1_refuses_demos_recorded_with_another_drawer_mode(recorded_dataset
         check_demo_drawers(recorded_dataset, "cycle")
 
 
-def test_table1_reuses_a_training_only_if_it_ran_with_its_recipe(tmp_path):
-    """A row trained with another recipe (no colour augmentation, other demos) must not be reported as this one."""
-    import draccus
-    from lerobot.configs.train import TrainPipelineConfig
-
-    assert parse_field_args(["aug_color_prob=0.5", "mask_scope=encoder", "augment=true"], "--train-arg") == {
-        "aug_color_prob": 0.5, "mask_scope": "encoder", "augment": True}
-    with pytest.raises(ValueError, match="--train-arg takes KEY=VALUE; got 'aug_color_prob'"):
-        parse_field_args(["aug_color_prob"], "--train-arg")
-    config_file = Path(__file__).parents[1] / "configs" / "masked_reconstruction.json"
-    with draccus.config_type("json"):  # what lerobot-train saves beside a checkpoint, from our config file
-        cfg = draccus.parse(TrainPipelineConfig, str(config_file), args=["--policy.aug_color_prob=0.25"])
+def test_table1_reuses_a_training_only_if_it_ran_with_its_recipe(tmp_path, capsys):
+    """A row trained with another recipe (no colour augmentation, other demos, an older policy config) must not be
+    reported as this one; the configs are the ones lerobot-train's parser builds and LeRobot saves."""
+    config_file = str(Path(__file__).parents[1] / "configs" / "masked_reconstruction.json")
+    data = Path("data/open_drawer_cycle_keyframes")
+    recipe = training_recipe(config_file, data, ["aug_color_prob=.25"])
+    assert recipe.policy.aug_color_prob == 0.25 and recipe.dataset.root == str(data)
     checkpoint = tmp_path / "checkpoints" / "002500"
     model = checkpoint / "pretrained_model"
     model.mkdir(parents=True)
-    cfg.policy._save_pretrained(model)
-    cfg._save_pretrained(model)
-    row = json.loads(config_file.read_text())["policy"]
-    data = Path(cfg.dataset.root)
-    check_trained_with(checkpoint, {**row, "aug_color_prob": 0.25}, data)
+    recipe.policy._save_pretrained(model)
+    recipe._save_pretrained(model)
+    check_trained_with(checkpoint, recipe)
     with pytest.raises(RuntimeError, match=r"002500/pretrained_model/config.json was trained with "
-                                           r"\{'aug_color_prob': 0.25\}, not the config file's and --train-arg values "
-                                           r"\{'aug_color_prob': 0.5\}"):
-        check_trained_with(checkpoint, row, data)
-    with pytest.raises(RuntimeError, match=r"\{'no_such_field': '<missing>'\}"):
-        check_trained_with(checkpoint, {"no_such_field": 1}, data)
+                                           r"\{'aug_color_prob': 0.25\}, not this run's \{'aug_color_prob': 0.5\}"):
+        check_trained_with(checkpoint, training_recipe(config_file, data, []))
     with pytest.raises(RuntimeError, match=r"train_config.json was trained on data/open_drawer_cycle_keyframes, "
                                            r"not --data data/open_drawer_keyframes"):
-        check_trained_with(checkpoint, {"aug_color_prob": 0.25}, Path("data/open_drawer_keyframes"))
+        check_trained_with(checkpoint, training_recipe(config_file, Path("data/open_drawer_keyframes"),
+                                                       ["aug_color_prob=0.25"]))
+    saved = json.loads((model / "config.json").read_text())
+    del saved["aug_color_prob"]  # a checkpoint of the code before colour augmentation existed
+    (model / "config.json").write_text(json.dumps(saved))
+    with pytest.raises(RuntimeError, match=r"\{'aug_color_prob': '<missing>'\}"):
+        check_trained_with(checkpoint, recipe)
+    with pytest.raises(SystemExit):
+        training_recipe(config_file, data, ["no_such_field=1"])
+    assert "--policy.no_such_field=1" in capsys.readouterr().err
 
 
 def test_env_config_rejects_unknown_condition():
