@@ -9,6 +9,10 @@ compared with the expert's keyframe of that index: position error (cm), rotation
 half-turn symmetry), gripper command. The first step off by more than 2 cm or 10 deg, or with the wrong gripper,
 names the failure (e.g. "step 1 (grasp): position"). After a deviation the expert's later keyframes no longer
 describe the scene, so only the steps up to the first failure are summarized.
+
+`--closed-fingers-at M` is a diagnostic, not a fix: the policy is shown a closed gripper's fingers at M metres
+each (the round training handle stops them at 0.0094) whatever they grip, to tell whether it reads "grasped"
+from the finger width. The scene and its physics are unchanged.
 """
 
 from __future__ import annotations
@@ -49,7 +53,17 @@ def first_failure(steps: list[dict], names: Sequence[str]) -> str | None:
     return None
 
 
-def run_episode(env, policy, pre, post, seed: int, env_pre) -> dict:
+def with_closed_fingers_at(obs: dict, finger_m: float | None) -> dict:
+    """The env's observation with a closed gripper's fingers reported at +-finger_m (None: as observed)."""
+    state = obs["agent_pos"]
+    if finger_m is None or state[schema.STATE_SLICES["gripper_open"]][0] >= 0.5:
+        return obs
+    state = state.copy()
+    state[schema.STATE_SLICES["fingers"]] = (finger_m, -finger_m)
+    return {**obs, "agent_pos": state}
+
+
+def run_episode(env, policy, pre, post, seed: int, env_pre, closed_fingers_at: float | None = None) -> dict:
     from lerobot.envs.utils import preprocess_observation
 
     from lerobot_peract3d.sim.demo import record_demo
@@ -60,7 +74,7 @@ def run_episode(env, policy, pre, post, seed: int, env_pre) -> dict:
     obs, info = env.reset(seed=seed)
     steps, success = [], False
     for k in range(env.max_keyframes):
-        batch = preprocess_observation(obs)
+        batch = preprocess_observation(with_closed_fingers_at(obs, closed_fingers_at))
         batch["task"] = [env.task_description]
         batch = env_pre(batch)  # the env's processors, as lerobot-eval runs them
         policy.reset()
@@ -86,6 +100,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=1000, help="lerobot-eval's --seed (table1 evaluates from 1000)")
     ap.add_argument("--seed-offset", type=int, default=schema.EVAL_SEED_OFFSET)
     ap.add_argument("--out", type=Path, default=None, help="write every episode's errors here as JSON")
+    ap.add_argument("--closed-fingers-at", type=float, default=None, metavar="M",
+                    help="diagnostic: show the policy a closed gripper's fingers at +-M metres (see above)")
     args = ap.parse_args(argv)
 
     from lerobot.policies.factory import make_pre_post_processors
@@ -104,7 +120,7 @@ def main(argv=None) -> int:
         env = DrawerKeyframeEnv(condition=condition, seed_offset=args.seed_offset)
         env_pre, _ = RobosuiteDrawerEnv(task=condition, seed_offset=args.seed_offset).get_env_processors()
         try:
-            episodes = [run_episode(env, policy, pre, post, args.seed + i, env_pre) for i in range(args.episodes)]
+            episodes = [run_episode(env, policy, pre, post, args.seed + i, env_pre, args.closed_fingers_at) for i in range(args.episodes)]
         finally:
             env.close()
         report[condition] = episodes

@@ -9,6 +9,11 @@ Colour augmentation (`color_augment`, not PerAct's): a sample is recoloured with
 world-aligned cell of `color_cell_m` getting its own per-channel gain and shift. The ten demos show one cabinet
 colour, so nothing in them tells the decoder that colour is not what finds the handle; recolouring the scene in
 patches of object-part size while leaving its geometry alone does.
+
+Finger augmentation (`finger_augment`, not PerAct's): a closed gripper's finger positions move apart or together
+by a common U(-finger_m, finger_m) per sample. Where a closed gripper's fingers stop is the held bar's size, and
+the demos hold one bar: without this the policy reads "the fingers at 9.4 mm" as "grasped", and on a thicker
+bar (the square handles stop them at 15 mm) it grasps again instead of pulling.
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ import torch
 from torch import Tensor
 
 from lerobot_peract3d.geometry import quat_multiply, yaw_matrix, yaw_quaternion
+from lerobot_peract3d.observation import FINGER_SCALE, FINGER_TRAVEL_M, PROPRIO_FINGERS, PROPRIO_GRIPPER_OPEN
 
 
 @dataclass
@@ -34,11 +40,13 @@ class AugmentationParams:
     color_cell_m: float
     color_gain: float
     color_shift: float
+    finger_m: float
 
     @classmethod
     def from_policy_config(cls, config) -> "AugmentationParams":
         return cls(config.aug_translation_m, config.aug_yaw_deg, config.aug_yaw_step_deg, config.aug_max_tries,
-                   config.aug_color_prob, config.aug_color_cell_m, config.aug_color_gain, config.aug_color_shift)
+                   config.aug_color_prob, config.aug_color_cell_m, config.aug_color_gain, config.aug_color_shift,
+                   config.aug_finger_m)
 
 
 def se3_augment(points: Tensor, action: Tensor, bounds, params: AugmentationParams,
@@ -96,4 +104,18 @@ def color_augment(points: Tensor, colors: Tensor, bounds, params: AugmentationPa
         g = gain.reshape(-1, 3).to(dt).index_select(0, at).reshape(rows.numel(), -1, 3)  # (A, N, 3)
         s = shift.reshape(-1, 3).to(dt).index_select(0, at).reshape(rows.numel(), -1, 3)
         out[rows] = (g * (colors[rows] + 1) / 2 + s).clamp(0, 1) * 2 - 1
+    return out
+
+
+def finger_augment(proprio: Tensor, params: AugmentationParams, generator: torch.Generator | None = None) -> Tensor:
+    """proprio (B, 4) as `observation.batch_to_points` builds it -> a copy whose closed grippers' fingers (left
+    in [0, travel], right in [-travel, 0]) are moved by +-delta, delta ~ U(-finger_m, finger_m) m per sample."""
+    b, dev = proprio.shape[0], proprio.device
+    delta = (torch.rand(b, generator=generator, device=dev, dtype=proprio.dtype) * 2 - 1) * params.finger_m  # (B,)
+    delta = delta * (proprio[:, PROPRIO_GRIPPER_OPEN] < 0.5) * FINGER_SCALE  # open grippers keep theirs
+    travel = FINGER_TRAVEL_M * FINGER_SCALE
+    out = proprio.clone()
+    left, right = PROPRIO_FINGERS.start, PROPRIO_FINGERS.start + 1
+    out[:, left] = (proprio[:, left] + delta).clamp(0.0, travel)
+    out[:, right] = (proprio[:, right] - delta).clamp(-travel, 0.0)
     return out

@@ -86,6 +86,9 @@ class PerAct3DConfig(PreTrainedConfig):
             (<= 0: one transform per sample).
         aug_color_gain, aug_color_shift: per-channel gain U(1 +- gain) and shift U(+-shift), in [0, 1] colour
             units; the defaults take mid-grey anywhere from black to white.
+        aug_finger_m: a closed gripper's finger positions in the proprio move apart or together by
+            U(+-aug_finger_m) metres per sample (0: off, PerAct's recipe); needs `augment`. Where closed fingers
+            stop is the held bar's size, which the demos show for one bar only.
         optimizer_lr, optimizer_weight_decay, optimizer_betas: AdamW (PerAct: LAMB, lr 5e-4, weight decay 1e-6).
         scheduler_warmup_steps, scheduler_decay_steps, scheduler_decay_lr: linear warm-up, then cosine decay
             (LeRobot's cosine_decay_with_warmup; warm-up 0 = constant lr as PerAct).
@@ -162,6 +165,7 @@ class PerAct3DConfig(PreTrainedConfig):
     aug_color_cell_m: float = 0.1
     aug_color_gain: float = 0.5
     aug_color_shift: float = 0.25
+    aug_finger_m: float = 0.0
 
     # optimizer: PerAct uses LAMB, which torch lacks; AdamW with PerAct's lr and weight decay
     optimizer_lr: float = 5e-4
@@ -200,6 +204,8 @@ class PerAct3DConfig(PreTrainedConfig):
         if self.aug_color_gain < 0 or self.aug_color_shift < 0:
             raise ValueError(f"aug_color_gain and aug_color_shift must be >= 0; got {self.aug_color_gain}, "
                              f"{self.aug_color_shift}")
+        if not 0.0 <= self.aug_finger_m <= 0.04:
+            raise ValueError(f"aug_finger_m must be in [0, 0.04] m (the fingers' travel); got {self.aug_finger_m}")
         for name in ("occupancy_class_weight", "patch_occupancy_class_weight"):
             if not 0.0 < getattr(self, name) < 1.0:
                 raise ValueError(f"{name} must be in (0, 1); got {getattr(self, name)}")

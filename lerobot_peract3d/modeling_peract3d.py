@@ -22,7 +22,7 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 
 from lerobot_peract3d import schema
 from lerobot_peract3d.action_codec import ActionCodec
-from lerobot_peract3d.augmentation import AugmentationParams, color_augment, se3_augment
+from lerobot_peract3d.augmentation import AugmentationParams, color_augment, finger_augment, se3_augment
 from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
 from lerobot_peract3d.losses import action_losses, occupancy_loss, rgb_loss, translation_loss
 from lerobot_peract3d.masking import random_patch_mask
@@ -178,6 +178,8 @@ class PerAct3DPolicy(PreTrainedPolicy):
             points, action = se3_augment(points, action, cfg.scene_bounds, self.aug_params)
             if cfg.aug_color_prob > 0:
                 colors = color_augment(points, colors, cfg.scene_bounds, self.aug_params)
+            if cfg.aug_finger_m > 0:
+                proprio = finger_augment(proprio, self.aug_params)
         vox = self.voxelizer(points, colors, valid)
         hidden = None
         if self.training and cfg.reconstruction == "masked":

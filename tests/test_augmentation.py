@@ -7,8 +7,9 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from lerobot_peract3d import schema
-from lerobot_peract3d.augmentation import AugmentationParams, color_augment, se3_augment
+from lerobot_peract3d.augmentation import AugmentationParams, color_augment, finger_augment, se3_augment
 from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
+from lerobot_peract3d.observation import FINGER_SCALE
 
 PERACT = AugmentationParams.from_policy_config(PerAct3DConfig(device="cpu"))  # PerAct's ranges
 
@@ -87,3 +88,27 @@ def test_color_augment_probability_zero_one_and_one_cell():
     a = color_augment(points, colors, schema.WORKSPACE_BOUNDS, COLOR, generator=torch.Generator().manual_seed(3))
     b = color_augment(points, colors, schema.WORKSPACE_BOUNDS, COLOR, generator=torch.Generator().manual_seed(3))
     torch.testing.assert_close(a, b)  # seeded -> deterministic
+
+
+def test_finger_augment_moves_closed_fingers_only_within_range_and_travel():
+    g = torch.Generator().manual_seed(0)
+    params = replace(PERACT, finger_m=0.01)
+    b = 256
+    # proprio (B, 4): gripper open, fingers (scaled), time; even rows closed on a 1.9 cm bar, odd rows open
+    closed = torch.arange(b) % 2 == 0
+    fingers = torch.where(closed[:, None], torch.tensor([0.0094, -0.0094]), torch.tensor([0.04, -0.04]))
+    proprio = torch.cat([(~closed).float()[:, None], fingers * FINGER_SCALE, torch.full((b, 1), 0.2)], 1)
+    new = finger_augment(proprio, params, generator=g)
+    torch.testing.assert_close(new[~closed], proprio[~closed])  # an open gripper's fingers are not the bar's size
+    torch.testing.assert_close(new[:, [0, 3]], proprio[:, [0, 3]])  # gripper state and time untouched
+    moved = (new[closed, 1:3] - proprio[closed, 1:3]) / FINGER_SCALE  # (B/2, 2) metres
+    torch.testing.assert_close(moved[:, 0], -moved[:, 1])  # the two fingers move apart or together
+    assert moved[:, 0].abs().max() <= 0.01 + 1e-6 and moved[:, 0].std() > 0.004  # spread over U(-1 cm, 1 cm)
+    assert (moved[:, 0] > 0).any() and (moved[:, 0] < 0).any()
+    # clamped to the Panda's travel: left in [0, 0.04] m, right in [-0.04, 0]
+    tight = proprio.clone()
+    tight[:, 1:3] = torch.tensor([0.002, -0.002]) * FINGER_SCALE
+    out = finger_augment(tight, replace(PERACT, finger_m=0.04), generator=g) / FINGER_SCALE
+    assert (out[:, 1] >= 0).all() and (out[:, 2] <= 0).all() and (out[:, 1] <= 0.04).all()
+    a = finger_augment(proprio, params, generator=torch.Generator().manual_seed(3))
+    torch.testing.assert_close(a, finger_augment(proprio, params, generator=torch.Generator().manual_seed(3)))

@@ -220,3 +220,23 @@ def test_keyframe_errors_name_the_first_failing_step():
     steps = [e, step_errors(off, expert)]
     assert first_failure(steps, ["pregrasp", "grasp"]) == "step 1 (grasp): position+gripper"
     assert first_failure(steps[:1], ["pregrasp"]) is None
+
+
+def test_closed_fingers_diagnostic_rewrites_only_a_closed_grippers_fingers():
+    import numpy as np
+
+    from benchmarks.keyframe_errors import with_closed_fingers_at
+
+    sl = schema.STATE_SLICES
+    state = np.arange(schema.STATE_DIM, dtype=np.float32) / 100
+    state[sl["fingers"]] = (0.015, -0.015)  # closed on the square bar
+    closed, opened = state.copy(), state.copy()
+    closed[sl["gripper_open"]], opened[sl["gripper_open"]] = 0.0, 1.0
+    out = with_closed_fingers_at({"agent_pos": closed, "pixels": "kept"}, 0.0094)["agent_pos"]
+    np.testing.assert_allclose(out[sl["fingers"]], (0.0094, -0.0094))
+    keep = np.ones(schema.STATE_DIM, bool)
+    keep[sl["fingers"]] = False
+    np.testing.assert_array_equal(out[keep], closed[keep])
+    np.testing.assert_allclose(closed[sl["fingers"]], (0.015, -0.015))  # the env's array is not modified
+    assert with_closed_fingers_at({"agent_pos": opened}, 0.0094)["agent_pos"] is opened
+    assert with_closed_fingers_at({"agent_pos": closed}, None)["agent_pos"] is closed

@@ -109,6 +109,25 @@ def test_colour_augmentation_recolours_training_scenes_only(dataset):
     torch.testing.assert_close(seen[1], observed)  # never outside training
 
 
+def test_finger_augmentation_moves_closed_fingers_in_training_only(dataset):
+    from lerobot_peract3d.observation import batch_to_points
+
+    cfg, policy, pre, post = build(dataset, aug_finger_m=0.01)
+    batch = pre(first_batch(dataset))
+    batch[schema.STATE_KEY][:, schema.STATE_SLICES["gripper_open"]] = 0.0  # every sample's gripper closed,
+    batch[schema.STATE_KEY][:, schema.STATE_SLICES["fingers"]] = torch.tensor([0.0094, -0.0094])  # on a 1.9 cm bar
+    observed = batch_to_points(batch, cfg).proprio  # (B, 4)
+    seen, run = [], policy._run_network
+    policy._run_network = lambda vox, hidden, proprio, *a, **kw: seen.append(proprio) or run(vox, hidden, proprio,
+                                                                                              *a, **kw)
+    policy.train()
+    policy.forward(batch)
+    policy.eval()
+    policy.forward(batch)
+    assert ((seen[0] - observed)[:, 1:3].abs() > 1e-4).all()  # both fingers of every closed sample moved
+    torch.testing.assert_close(seen[1], observed)  # never outside training
+
+
 def test_save_load_round_trip(dataset, tmp_path):
     cfg, policy, pre, post = build(dataset)
     policy.train()
