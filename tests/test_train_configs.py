@@ -64,6 +64,7 @@ def test_table1_configs_parse_and_share_hyperparameters():
     assert masked.mask_scope == "encoder"  # chosen on the validation seeds (README, Table I)
     assert all(c.policy.inference_shifts == 3 for c in cfgs.values())  # chosen on the validation seeds too
     assert all(c.policy.aug_color_prob == 0.5 for c in cfgs.values())  # and so were colour augmentation and cycled demos
+    assert all(c.policy.aug_finger_m == 0.01 for c in cfgs.values())  # and finger augmentation (finger_width.md)
 
 
 def test_configs_lr_schedule_spans_the_run_and_bad_fields_are_refused():
