@@ -120,7 +120,8 @@ def main(argv=None) -> int:
         env = DrawerKeyframeEnv(condition=condition, seed_offset=args.seed_offset)
         env_pre, _ = RobosuiteDrawerEnv(task=condition, seed_offset=args.seed_offset).get_env_processors()
         try:
-            episodes = [run_episode(env, policy, pre, post, args.seed + i, env_pre, args.closed_fingers_at) for i in range(args.episodes)]
+            episodes = [run_episode(env, policy, pre, post, args.seed + i, env_pre, args.closed_fingers_at)
+                        for i in range(args.episodes)]
         finally:
             env.close()
         report[condition] = episodes
