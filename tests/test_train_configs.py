@@ -90,7 +90,8 @@ def test_configs_lr_schedule_spans_the_run_and_bad_fields_are_refused():
             assert max(lrs) == pytest.approx(p.optimizer_lr, rel=0.02), name
             assert lrs[-1] == pytest.approx(p.scheduler_decay_lr, rel=0.05), (name, steps)  # decayed at the end
     for bad, field in (("--policy.mask_scope=everything", "mask_scope"), ("--policy.decoder=dense", "decoder"),
-                       ("--policy.aug_color_prob=1.5", "aug_color_prob"), ("--policy.aug_finger_m=0.05", "aug_finger_m")):
+                       ("--policy.aug_color_prob=1.5", "aug_color_prob"),
+                       ("--policy.aug_finger_m=0.05", "aug_finger_m")):
         with pytest.raises(Exception) as info:
             parse(REPO / "configs" / "masked_reconstruction.json", [bad])
         chain, e = [], info.value  # draccus wraps our ValueError; the root of the chain names the field
