@@ -25,7 +25,8 @@ import torch
 from torch import Tensor
 
 from lerobot_peract3d.geometry import quat_multiply, yaw_matrix, yaw_quaternion
-from lerobot_peract3d.observation import FINGER_SCALE, FINGER_TRAVEL_M, PROPRIO_FINGERS, PROPRIO_GRIPPER_OPEN
+from lerobot_peract3d.observation import FINGER_SCALE, PROPRIO_FINGERS, PROPRIO_GRIPPER_OPEN
+from lerobot_peract3d.schema import FINGER_TRAVEL_M
 
 
 @dataclass

@@ -204,8 +204,9 @@ class PerAct3DConfig(PreTrainedConfig):
         if self.aug_color_gain < 0 or self.aug_color_shift < 0:
             raise ValueError(f"aug_color_gain and aug_color_shift must be >= 0; got {self.aug_color_gain}, "
                              f"{self.aug_color_shift}")
-        if not 0.0 <= self.aug_finger_m <= 0.04:
-            raise ValueError(f"aug_finger_m must be in [0, 0.04] m (the fingers' travel); got {self.aug_finger_m}")
+        if not 0.0 <= self.aug_finger_m <= schema.FINGER_TRAVEL_M:
+            raise ValueError(f"aug_finger_m must be in [0, {schema.FINGER_TRAVEL_M}] m (the fingers' travel); "
+                             f"got {self.aug_finger_m}")
         for name in ("occupancy_class_weight", "patch_occupancy_class_weight"):
             if not 0.0 < getattr(self, name) < 1.0:
                 raise ValueError(f"{name} must be in (0, 1); got {getattr(self, name)}")

@@ -23,8 +23,7 @@ from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
 from lerobot_peract3d.geometry import as_matrices, check_calibration, depth_to_world_points, valid_depth_mask
 
 FINGER_SCALE = 25.0  # robosuite Panda finger qpos spans ~[0, 0.04] m: scaled to ~[0, 1]
-FINGER_TRAVEL_M = 0.04  # the Panda's finger joints: left in [0, 0.04] m, right in [-0.04, 0]
-PROPRIO_GRIPPER_OPEN, PROPRIO_FINGERS, PROPRIO_TIME = 0, slice(1, 3), 3  # PointObservation.proprio's layout
+PROPRIO_GRIPPER_OPEN, PROPRIO_FINGERS = 0, slice(1, 3)  # PointObservation.proprio's layout (then time)
 MILLIMETRE_HINT = 20.0  # a typical depth above this many "metres" may be millimetres (LeRobot's default unit)
 DEPTH_UNIT_PIXEL_STRIDE = 8  # the unit test reads every 8th pixel per axis: 1/64 of the depth is plenty
 

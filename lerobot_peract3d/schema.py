@@ -96,6 +96,7 @@ STATE_NAMES: tuple[str, ...] = (
 STATE_DIM = len(STATE_NAMES)
 STATE_SLICES = {"eef_pos": slice(0, 3), "eef_quat": slice(3, 7), "gripper_open": slice(7, 8),
                 "fingers": slice(8, 10), "time": slice(10, 11)}
+FINGER_TRAVEL_M = 0.04  # the Panda's finger joints: left in [0, 0.04] m, right in [-0.04, 0]
 
 # The keyframe action: absolute world-frame grip-site pose of the next keyframe.
 ACTION_NAMES: tuple[str, ...] = ("x", "y", "z", "qx", "qy", "qz", "qw", "gripper_open", "ignore_collision")
