@@ -18,6 +18,7 @@ from lerobot_peract3d import schema
 RECONSTRUCTION_MODES = ("none", "full", "masked")
 MASK_SCOPES = ("input", "encoder", "reconstruction")
 INFERENCE_SHIFTS = (1, 3, 5)  # select_action's copies of the scene: odd, so the median is one of them
+MAX_TRANSLATION_WINDOW_CM = 15.0  # 3 patches: the window reads the inference_patches candidates only
 
 
 @OptimizerConfig.register_subclass("adamw_fused")
@@ -67,6 +68,8 @@ class PerAct3DConfig(PreTrainedConfig):
             first as observed, the others shifted by half a patch along every axis (corners of a tetrahedron).
             The translation is the median of the copies' (shifted back), the other heads the argmax of their
             summed log-probabilities. 1: one pass.
+        translation_window_cm: select_action's translation is the probability-weighted mean of the candidate
+            voxels within this radius (cm) of the most likely one, per copy; 0: that voxel's centre (PerAct).
         reconstruction: "none" (PerAct), "full" or "masked" (the paper's rows).
         mask_ratio: fraction of patches hidden on a masked sample (paper: 0.8).
         mask_sample_fraction: fraction of a batch's samples that are masked (paper: 0.5).
@@ -136,6 +139,7 @@ class PerAct3DConfig(PreTrainedConfig):
     local_readout_dim: int | None = None  # the decoded latents' readout into the U-Net (None: local_channels)
     inference_patches: int = 8  # select_action computes in-patch offsets at this many most likely patches
     inference_shifts: int = 1  # select_action's copies of the scene, shifted by half a patch (1, 3 or 5; 1: off)
+    translation_window_cm: float = 0.0  # select_action's translation: mean of log p(voxel) within this of the argmax
 
     # objectives
     reconstruction: str = "masked"  # "none" (PerAct) | "full" | "masked"
@@ -195,6 +199,9 @@ class PerAct3DConfig(PreTrainedConfig):
         if self.inference_shifts not in INFERENCE_SHIFTS:
             raise ValueError(f"inference_shifts must be one of {INFERENCE_SHIFTS} (an odd count, for the median); "
                              f"got {self.inference_shifts}")
+        if not 0 <= self.translation_window_cm <= MAX_TRANSLATION_WINDOW_CM:
+            raise ValueError(f"translation_window_cm must be in [0, {MAX_TRANSLATION_WINDOW_CM}] cm (0: the argmax "
+                             f"voxel); got {self.translation_window_cm}")
         if self.n_obs_steps != 1:
             raise ValueError(f"peract3d uses the current frame only: n_obs_steps must be 1, got {self.n_obs_steps}")
         if self.local_readout_dim is not None and self.local_readout_dim < 1:

@@ -109,28 +109,27 @@ class PerAct3DPolicy(PreTrainedPolicy):
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
-        """(B, 9) next keyframe action: argmax of every head; translation = centre of the best voxel.
+        """(B, 9) next keyframe action: argmax of every head; translation = centre of the best voxel, or with
+        translation_window_cm > 0 the mean of log p(voxel) within that radius of it (`_translation`).
 
         With inference_shifts K > 1 the K copies of the scene run as one batch: a sub-patch shift changes which
         patch and offset a point falls in, so the copies err differently, and their median translation drops
         a copy's outlier (measured on the validation demos: docs/results/inference_shifts.md)."""
         points, colors, valid, proprio, tasks = self._observation(batch)
         k, b = self.config.inference_shifts, points.shape[0]
-        shifts = self._view_shifts().to(points)  # (K, 3) metres
+        shifts = self._view_shifts().to(points)  # (K, 3) metres; K = 1: no shift
         if k > 1:  # the copies as one batch, copy-major: (K * B, ...)
             points = (points[None] + shifts[:, None, None]).flatten(0, 1)  # (K * B, N, 3)
             colors, valid, proprio, tasks = colors.repeat(k, 1, 1), valid.repeat(k, 1), proprio.repeat(k, 1), tasks * k
         out = self._run_network(self.voxelizer(points, colors, valid), None, proprio, tasks, offset_patch=None,
                                 recon=False, top_patches=self.config.inference_patches)
-        if k == 1:
-            return self._decode(out)
-        ijk = patch_major_to_ijk(out.best_voxel(), self.config.voxel_size, self.config.patch_size)  # (K * B, 3)
-        xyz = (self.codec.voxel_centre(ijk).view(k, b, 3) - shifts[:, None]).median(0).values  # (B, 3)
+        xyz = (self._translation(out).view(k, b, 3) - shifts[:, None]).median(0).values  # (B, 3)
 
         def vote(logits: Tensor) -> Tensor:  # (K * B, ..., n) -> (B, ...) argmax of the summed log-probabilities
             return logits.log_softmax(-1).view(k, b, *logits.shape[1:]).sum(0).argmax(-1)
 
-        action = self.codec.decode(ijk[:b], vote(out.rotation), vote(out.gripper), vote(out.collision))
+        ijk = patch_major_to_ijk(out.best_voxel()[:b], self.config.voxel_size, self.config.patch_size)  # (B, 3)
+        action = self.codec.decode(ijk, vote(out.rotation), vote(out.gripper), vote(out.collision))
         lo, hi = torch.tensor(self.config.scene_bounds, device=xyz.device).view(2, 3)
         action[:, :3] = torch.minimum(torch.maximum(xyz, lo), hi)  # a border voxel shifted back stays inside
         return action
@@ -255,10 +254,30 @@ class PerAct3DPolicy(PreTrainedPolicy):
         signs = torch.tensor([[0, 0, 0], [1, 1, 1], [-1, -1, 1], [-1, 1, -1], [1, -1, -1]], dtype=torch.float32)
         return signs[: self.config.inference_shifts] * self.voxelizer.voxel_size() * (self.config.patch_size / 2)
 
+    def _translation(self, out) -> Tensor:
+        """(B, 3) world position from log p(voxel) over the candidate patches' voxels: the centre of the most
+        likely voxel, or with translation_window_cm = r > 0 the probability-weighted mean of the voxels within r
+        of it. Why: a bar's grasp line is a ridge of nearly equal voxels, and its argmax lands anywhere along it
+        (docs/results/translation_window.md)."""
+        cfg = self.config
+        lp = out.candidate_log_probs().flatten(1)  # (B, K p^3)
+        ids = out.candidate_voxel_ids()  # (B, K p^3)
+        best = ids.gather(1, lp.argmax(-1, keepdim=True))[:, 0]  # (B,)
+        centre = self.codec.voxel_centre(patch_major_to_ijk(best, cfg.voxel_size, cfg.patch_size))  # (B, 3)
+        if cfg.translation_window_cm == 0:
+            return centre
+        xyz = self.codec.voxel_centre(patch_major_to_ijk(ids, cfg.voxel_size, cfg.patch_size).flatten(0, 1))
+        xyz = xyz.view(*ids.shape, 3)  # (B, K p^3, 3)
+        near = (xyz - centre[:, None]).norm(dim=-1) <= cfg.translation_window_cm / 100 + 1e-6  # the best is in
+        weights = lp.masked_fill(~near, float("-inf")).softmax(-1)  # (B, K p^3)
+        return (weights[..., None] * xyz).sum(1)
+
     def _decode(self, out) -> Tensor:
-        """Argmax of log p(voxel) over the voxels of the candidate patches, and of every other head."""
+        """One pass's action: `_translation`, and the argmax of every other head."""
         ijk = patch_major_to_ijk(out.best_voxel(), self.config.voxel_size, self.config.patch_size)
-        return self.codec.decode(ijk, out.rotation.argmax(-1), out.gripper.argmax(-1), out.collision.argmax(-1))
+        action = self.codec.decode(ijk, out.rotation.argmax(-1), out.gripper.argmax(-1), out.collision.argmax(-1))
+        action[:, :3] = self._translation(out)
+        return action
 
     def _observation(self, batch: dict) -> tuple[Tensor, Tensor, Tensor, Tensor, list[str]]:
         obs = batch_to_points(batch, self.config, next(self.parameters()).device)

@@ -104,12 +104,16 @@ class NetworkOutput:
         lp_patch = self.translation_patch.log_softmax(-1).gather(1, self.offset_patches)  # (B, K)
         return lp_patch[..., None] + self.translation_offset.log_softmax(-1)
 
+    def candidate_voxel_ids(self) -> Tensor:
+        """(B, K p^3) patch-major ids of the candidate patches' voxels, in candidate_log_probs' order."""
+        p3 = self.translation_offset.shape[-1]
+        offsets = torch.arange(p3, device=self.offset_patches.device)
+        return (self.offset_patches[..., None] * p3 + offsets).flatten(1)
+
     def best_voxel(self) -> Tensor:
         """(B,) patch-major id of the most likely voxel among the candidate patches' voxels."""
-        lp = self.candidate_log_probs()
-        p3 = lp.shape[-1]
-        best = lp.flatten(1).argmax(-1)  # (B,) in [0, K p^3)
-        return self.offset_patches.gather(1, (best // p3)[:, None])[:, 0] * p3 + best % p3
+        best = self.candidate_log_probs().flatten(1).argmax(-1)  # (B,) in [0, K p^3)
+        return self.candidate_voxel_ids().gather(1, best[:, None])[:, 0]
 
     def translation_log_probs(self) -> Tensor:
         """(B, G^3) log p(voxel) over patch-major voxel ids; needs offsets at every patch (top_patches=None)."""

@@ -363,3 +363,29 @@ def test_shifted_copies_give_the_median_translation_and_summed_log_probs():
     for bad in (2, 4):
         with pytest.raises(ValueError, match="inference_shifts must be one of"):
             PerAct3DConfig(inference_shifts=bad)
+
+
+def test_translation_window_is_the_mean_of_log_p_near_its_argmax():
+    """translation_window_cm = r: the translation is the probability-weighted mean position of the voxels within
+    r of the most likely one, computed here from the full distribution that reconstruct returns (every patch a
+    candidate); r = 0 is that voxel's centre. Radii outside [0, 15] cm are refused."""
+    every = (TINY_POLICY["voxel_size"] // TINY_POLICY["patch_size"]) ** 3
+    policy = tiny_policy(inference_patches=every, translation_window_cm=6.0).eval()
+    batch = to_policy_batch([frame(seed=0), frame(box_centre=(0.1, -0.1, 0.95), seed=1)])
+    lp = policy.reconstruct(batch).translation_log_probs  # (B, G^3) patch-major
+    g, p = policy.config.voxel_size, policy.config.patch_size
+    xyz = policy.codec.voxel_centre(patch_major_to_ijk(torch.arange(g**3), g, p))  # (G^3, 3)
+    centre = xyz[lp.argmax(-1)]  # (B, 3)
+    near = (xyz[None] - centre[:, None]).norm(dim=-1) <= 0.06 + 1e-6  # (B, G^3)
+    prob = lp.exp() * near
+    expected = (prob[..., None] * xyz).sum(1) / prob.sum(1, keepdim=True)
+    got = policy.select_action(batch)[:, :3]
+    torch.testing.assert_close(got, expected)
+    # the window's mean is off the argmax voxel's centre here (by 0.3-0.7 mm, an untrained net's flat
+    # distribution), by more than assert_close's tolerance: the comparison above tells them apart
+    assert ((expected - centre).abs().amax(-1) > 2e-4).all()
+    policy.config.translation_window_cm = 0.0
+    torch.testing.assert_close(policy.select_action(batch)[:, :3], centre, rtol=0, atol=0)
+    for bad in (-1.0, 16.0):
+        with pytest.raises(ValueError, match="translation_window_cm must be in"):
+            PerAct3DConfig(translation_window_cm=bad)
