@@ -20,7 +20,7 @@ import json
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from benchmarks.generalization import VALIDATION_SEED
+from benchmarks.generalization import SECOND_VALIDATION_SEED, VALIDATION_DEMOS, VALIDATION_SEED
 from benchmarks.table1 import drawer_table, evaluate, per_drawer, wilson
 from lerobot_peract3d import schema
 from lerobot_peract3d.schema import CONDITIONS
@@ -32,7 +32,8 @@ def main(argv=None) -> int:
     ap.add_argument("checkpoints", nargs="+", type=Path, help="pretrained_model folders")
     ap.add_argument("--episodes", type=int, default=10, help="episodes per condition (validation seeds from 1000)")
     ap.add_argument("--first-seed", type=int, default=VALIDATION_SEED,
-                    help="seed of each condition's first episode; the validation demos' seeds run 1000-1019")
+                    help="seed of each condition's first episode; the validation demos' seeds run 1000-1039 "
+                         "(two sets of 20)")
     ap.add_argument("--conditions", nargs="+", default=list(CONDITIONS), choices=list(CONDITIONS))
     ap.add_argument("--jobs", type=int, default=2, help="lerobot-eval processes at once, one thread each")
     ap.add_argument("--out", type=Path, default=Path("outputs/closed_loop_validation"))
@@ -44,8 +45,9 @@ def main(argv=None) -> int:
     if args.first_seed < VALIDATION_SEED or last >= schema.EVAL_SEED_OFFSET:
         ap.error(f"seeds {args.first_seed}-{last} are not validation seeds: they must lie in "
                  f"[{VALIDATION_SEED}, {schema.EVAL_SEED_OFFSET}) (training seeds below, evaluation seeds above)")
-    if last > VALIDATION_SEED + 19:
-        print(f"note: seeds past {VALIDATION_SEED + 19} have no recorded validation demo (still not eval seeds)")
+    if last >= SECOND_VALIDATION_SEED + VALIDATION_DEMOS:
+        print(f"note: seeds past {SECOND_VALIDATION_SEED + VALIDATION_DEMOS - 1} have no recorded validation demo "
+              "(still not eval seeds)")
     # .../<run>/train/checkpoints/<step>/pretrained_model -> "<i>_<run>_<step>"
     names = [f"{i}_{c.parts[-5]}_{c.parts[-2]}" if len(c.parts) >= 5 else f"{i}_{c.name}"
              for i, c in enumerate(args.checkpoints)]

@@ -33,6 +33,8 @@ TRAIN_DATA = Path("data/open_drawer_keyframes")  # the decoder comparison's demo
 VALIDATION_DATA = Path("data/validation_keyframes")
 VALIDATION_SEED = 1000
 VALIDATION_DEMOS = 20
+SECOND_VALIDATION_DATA = Path("data/validation2_keyframes")  # 20 more, for choices made on the first set
+SECOND_VALIDATION_SEED = VALIDATION_SEED + VALIDATION_DEMOS
 
 
 def ensure_recorded(root: Path, repo_id: str, seed: int, episodes: int) -> None:
