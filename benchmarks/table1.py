@@ -142,13 +142,17 @@ def training_recipe(config_path: str, data: Path, train_args: list[str]):
 
 def check_trained_with(checkpoint: Path, recipe) -> None:
     """A reused training must have been run with the row's recipe (every policy field, and the demos), or the row
-    is not what the table says: a run of an older recipe is refused."""
+    is not what the table says: a run of an older recipe is refused. A field the saved config lacks (code older
+    than the field) counts as its default, which is what loading that checkpoint gives it: new fields default
+    to the behaviour from before them."""
     import draccus
 
     model = checkpoint / "pretrained_model"
     saved = json.loads((model / "config.json").read_text())
+    defaults = draccus.encode(type(recipe.policy)())
     expected = {k: v for k, v in draccus.encode(recipe.policy).items() if k not in FILLED_AT_TRAINING}
-    other = {k: saved.get(k, "<missing>") for k, v in expected.items() if saved.get(k, "<missing>") != v}
+    other = {k: saved.get(k, "<missing>") for k, v in expected.items()
+             if saved.get(k, defaults.get(k, "<missing>")) != v}
     if other:
         raise RuntimeError(f"{model / 'config.json'} was trained with {other}, not this run's "
                            f"{ {k: expected[k] for k in other} }: remove its run or pass another --out")

@@ -158,6 +158,12 @@ def test_table1_reuses_a_training_only_if_it_ran_with_its_recipe(tmp_path, capsy
     (model / "config.json").write_text(json.dumps(saved))
     with pytest.raises(RuntimeError, match=r"\{'aug_color_prob': '<missing>'\}"):
         check_trained_with(checkpoint, recipe)
+    # a field missing at the value its default gives is what loading the checkpoint gives it: reusable
+    recipe = training_recipe(config_file, data, ["aug_color_prob=.25", "translation_window_cm=0"])
+    saved["aug_color_prob"] = 0.25
+    del saved["translation_window_cm"]
+    (model / "config.json").write_text(json.dumps(saved))
+    check_trained_with(checkpoint, recipe)
     with pytest.raises(SystemExit):
         training_recipe(config_file, data, ["no_such_field=1"])
     assert "--policy.no_such_field=1" in capsys.readouterr().err
