@@ -65,6 +65,7 @@ def test_table1_configs_parse_and_share_hyperparameters():
     assert all(c.policy.inference_shifts == 3 for c in cfgs.values())  # chosen on the validation seeds too
     assert all(c.policy.aug_color_prob == 0.5 for c in cfgs.values())  # and so were colour augmentation and cycled demos
     assert all(c.policy.aug_finger_m == 0.01 for c in cfgs.values())  # and finger augmentation (finger_width.md)
+    assert all(c.policy.translation_window_cm == 6.0 for c in cfgs.values())  # and translation_window.md's window
 
 
 def test_configs_lr_schedule_spans_the_run_and_bad_fields_are_refused():
@@ -91,7 +92,8 @@ def test_configs_lr_schedule_spans_the_run_and_bad_fields_are_refused():
             assert lrs[-1] == pytest.approx(p.scheduler_decay_lr, rel=0.05), (name, steps)  # decayed at the end
     for bad, field in (("--policy.mask_scope=everything", "mask_scope"), ("--policy.decoder=dense", "decoder"),
                        ("--policy.aug_color_prob=1.5", "aug_color_prob"),
-                       ("--policy.aug_finger_m=0.05", "aug_finger_m")):
+                       ("--policy.aug_finger_m=0.05", "aug_finger_m"),
+                       ("--policy.translation_window_cm=20", "translation_window_cm")):
         with pytest.raises(Exception) as info:
             parse(REPO / "configs" / "masked_reconstruction.json", [bad])
         chain, e = [], info.value  # draccus wraps our ValueError; the root of the chain names the field
