@@ -78,20 +78,21 @@ def main(argv=None) -> int:
         rows, steps = rows + set_rows, steps + set_steps
     results = {}
     lines = ["| checkpoint | window (cm) | " + " | ".join(f"{c} median (cm) | {c} mean (cm)" for c in COLUMNS)
-             + " | all within 2 cm | " + " | ".join(f"pregrasp along the {a}" for a in AXES) + " |",
+             + " | all within 2 cm | " + " | ".join(f"pregrasp, {a} (median abs)" for a in AXES) + " |",
              "|---|---|" + "---|---|" * len(COLUMNS) + "---|" * (1 + len(AXES))]
     for checkpoint in args.checkpoints:
         policy = load_policy(checkpoint)
-        name = "/".join(checkpoint.parts[-5:-3]) if len(checkpoint.parts) >= 5 else checkpoint.name
+        # .../<run>/<row>/train/checkpoints/<step>/pretrained_model -> "<run>/<row> @ <step>"
+        name = f"{checkpoint.parents[3]} @ {checkpoint.parts[-2]}" if len(checkpoint.parts) >= 5 else str(checkpoint)
         for r in args.radii:
             policy.config.translation_window_cm = r
             res = summarize(score(policy, rows, steps, targets))
             res["pregrasp_by_axis_cm_median"] = dict(zip(AXES, pregrasp_by_axis(policy, rows, steps)))
             results.setdefault(str(checkpoint), {})[f"{r:g}"] = res
             cells = [res["all"] if c == "all" else res["per_step"][c] for c in COLUMNS]
-            lines.append(f"| {name} | {r:g} | " + " | ".join(f"{s['position_cm_median']:.2f} | {s['position_cm_mean']:.2f}"
-                                                           for s in cells) + f" | {res['all']['within_2cm']:.0%} | "
-                         + " | ".join(f"{v:.2f}" for v in res["pregrasp_by_axis_cm_median"].values()) + " |")
+            errors = " | ".join(f"{s['position_cm_median']:.2f} | {s['position_cm_mean']:.2f}" for s in cells)
+            by_axis = " | ".join(f"{v:.2f}" for v in res["pregrasp_by_axis_cm_median"].values())
+            lines.append(f"| {name} | {r:g} | {errors} | {res['all']['within_2cm']:.0%} | {by_axis} |")
             print(lines[-1], flush=True)
     demos = ", ".join(f"{SETS[n][0]} (seeds {SETS[n][1]}-{SETS[n][1] + VALIDATION_DEMOS - 1})" for n in args.sets)
     print(f"\nvalidation demos: {demos}, {len(rows)} keyframe rows\n")
