@@ -260,16 +260,14 @@ class PerAct3DPolicy(PreTrainedPolicy):
         of it. Why: a bar's grasp line is a ridge of nearly equal voxels, and its argmax lands anywhere along it
         (docs/results/translation_window.md)."""
         cfg = self.config
-        lp = out.candidate_log_probs().flatten(1)  # (B, K p^3)
-        ids = out.candidate_voxel_ids()  # (B, K p^3)
-        best = ids.gather(1, lp.argmax(-1, keepdim=True))[:, 0]  # (B,)
-        centre = self.codec.voxel_centre(patch_major_to_ijk(best, cfg.voxel_size, cfg.patch_size))  # (B, 3)
+        centre = self.codec.voxel_centre(patch_major_to_ijk(out.best_voxel(), cfg.voxel_size, cfg.patch_size))
         if cfg.translation_window_cm == 0:
-            return centre
+            return centre  # (B, 3)
+        ids = out.candidate_voxel_ids()  # (B, K p^3)
         xyz = self.codec.voxel_centre(patch_major_to_ijk(ids, cfg.voxel_size, cfg.patch_size).flatten(0, 1))
         xyz = xyz.view(*ids.shape, 3)  # (B, K p^3, 3)
-        near = (xyz - centre[:, None]).norm(dim=-1) <= cfg.translation_window_cm / 100 + 1e-6  # the best is in
-        weights = lp.masked_fill(~near, float("-inf")).softmax(-1)  # (B, K p^3)
+        near = (xyz - centre[:, None]).norm(dim=-1) <= cfg.translation_window_cm / 100 + 1e-6  # the best included
+        weights = out.candidate_log_probs().flatten(1).masked_fill(~near, float("-inf")).softmax(-1)  # (B, K p^3)
         return (weights[..., None] * xyz).sum(1)
 
     def _decode(self, out) -> Tensor:
