@@ -88,7 +88,7 @@ def score(policy, rows: list[dict], steps: list[int], train_targets: dict[int, n
                 known = train_targets.get(k)
                 e["to_training_cm"] = (float(np.linalg.norm(known - a[:3], axis=-1).min() * 100)
                                        if known is not None else float("nan"))
-                e["step"] = k
+                e["step"], e["position"] = k, a[:3]
                 out.append(e)
     policy.train()
     return out

@@ -34,26 +34,20 @@ AXES = ("drawer axis", "bar", "vertical")
 
 
 def cabinet_axes(seed: int) -> np.ndarray:
-    """(3, 3) rows: the drawer's out axis, the handle bar's axis and up, for an episode seed (the world turns the
-    cabinet by pi + yaw about z, and its drawers open along its body x)."""
+    """(3, 3) rows: the drawer's out axis (the cabinet body's x), the handle bar's axis and up, for an episode seed
+    (the pose depends on the seed alone)."""
     from lerobot_peract3d.sim.world import draw_episode
 
-    yaw = np.pi + draw_episode(seed).cabinet_yaw  # the pose depends on the seed alone
+    yaw = draw_episode(seed).body_yaw()
     out, up = np.array([np.cos(yaw), np.sin(yaw), 0.0]), np.array([0.0, 0.0, 1.0])
     return np.stack([out, np.cross(up, out), up])
 
 
-def pregrasp_by_axis(policy, rows: list[dict], steps: list[int]) -> list[float]:
-    """Median |pre-grasp error| (cm) along AXES: where along the 14 cm bar to stand is what a ridge leaves open."""
-    import torch
-
-    first = [r for r, k in zip(rows, steps) if k == 0]
-    policy.eval()
-    with torch.inference_mode():
-        pred = torch.cat([policy.select_action(torch.utils.data.default_collate(first[i:i + 8]))
-                          for i in range(0, len(first), 8)]).numpy()
-    comps = [cabinet_axes(int(np.asarray(r["episode.seed"]).reshape(-1)[0])) @ (p[:3] - r["action"][:3].numpy())
-             for r, p in zip(first, pred)]
+def pregrasp_by_axis(errors: list[dict], rows: list[dict]) -> list[float]:
+    """Median |pre-grasp error| (cm) along AXES, from `score`'s errors of `rows` (same order): where along the 14 cm
+    bar to stand is what a ridge leaves open."""
+    comps = [cabinet_axes(int(np.asarray(r["episode.seed"]).reshape(-1)[0]))
+             @ (e["position"] - r["action"][:3].numpy()) for e, r in zip(errors, rows) if e["step"] == 0]
     return [float(x) for x in np.median(np.abs(np.array(comps)), axis=0) * 100]
 
 
@@ -86,8 +80,9 @@ def main(argv=None) -> int:
         name = f"{checkpoint.parents[3]} @ {checkpoint.parts[-2]}" if len(checkpoint.parts) >= 5 else str(checkpoint)
         for r in args.radii:
             policy.config.translation_window_cm = r
-            res = summarize(score(policy, rows, steps, targets))
-            res["pregrasp_by_axis_cm_median"] = dict(zip(AXES, pregrasp_by_axis(policy, rows, steps)))
+            errors = score(policy, rows, steps, targets)
+            res = summarize(errors)
+            res["pregrasp_by_axis_cm_median"] = dict(zip(AXES, pregrasp_by_axis(errors, rows)))
             results.setdefault(str(checkpoint), {})[f"{r:g}"] = res
             cells = [res["all"] if c == "all" else res["per_step"][c] for c in COLUMNS]
             errors = " | ".join(f"{s['position_cm_median']:.2f} | {s['position_cm_mean']:.2f}" for s in cells)

@@ -47,6 +47,11 @@ class EpisodeSpec:
     cabinet_xy: tuple[float, float]
     cabinet_yaw: float  # radians, world frame; 0 means the drawers face world -x (the robot)
 
+    def body_yaw(self) -> float:
+        """The cabinet body's yaw about world z, radians: its drawers open along its body x, so a half-turn on
+        top of `cabinet_yaw` faces them to the robot."""
+        return np.pi + self.cabinet_yaw
+
 
 def draw_episode(seed: int, condition: str = "open_drawer", drawer: str = "random") -> EpisodeSpec:
     """Draw an episode's cabinet pose, appearance and target drawer: named, drawn ("random") or DRAWERS[seed % 3]
@@ -127,7 +132,7 @@ class CabinetWorld(ManipulationEnv):
         super()._reset_internal()
         x, y = self.episode.cabinet_xy
         self.sim.model.body_pos[self.cabinet_body_id] = np.array([x, y, TABLE_TOP_Z])
-        yaw = np.pi + self.episode.cabinet_yaw
+        yaw = self.episode.body_yaw()
         self.sim.model.body_quat[self.cabinet_body_id] = np.array([np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)])
         if self.fast_render:
             import mujoco
