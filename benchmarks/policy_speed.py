@@ -139,6 +139,7 @@ def _dense(args, queue) -> None:
     rss_imports = _rss_mb()
     g = args.dense_grid
     cfg = PerAct3DConfig(device="cpu", voxel_size=g)
+    cfg.fill_defaults()
     vox = Voxelizer(cfg.scene_bounds, g, cfg.patch_size)
     codec = ActionCodec(cfg.scene_bounds, g, cfg.rotation_resolution_deg)
     torch.manual_seed(0)

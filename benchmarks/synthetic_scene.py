@@ -34,9 +34,11 @@ def intrinsics(h=schema.IMAGE_HEIGHT, w=schema.IMAGE_WIDTH, fovy_deg=60.0) -> np
     return np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1]])
 
 
-def render(cam: str, box_centre, box_half, box_rgb=(200, 40, 40), h=schema.IMAGE_HEIGHT, w=schema.IMAGE_WIDTH):
-    """-> rgb uint8 (H, W, 3), depth float32 (H, W, 1) metres (0 = no return), K (3, 3), cam_to_world (4, 4)."""
-    k, t = intrinsics(h, w), look_at(EYES[cam], TARGET)
+def render(cam: str, box_centre, box_half, box_rgb=(200, 40, 40), h=schema.IMAGE_HEIGHT, w=schema.IMAGE_WIDTH,
+           eye=None):
+    """-> rgb uint8 (H, W, 3), depth float32 (H, W, 1) metres (0 = no return), K (3, 3), cam_to_world (4, 4).
+    The camera looks at TARGET from `eye` (default EYES[cam])."""
+    k, t = intrinsics(h, w), look_at(EYES[cam] if eye is None else eye, TARGET)
     v, u = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
     dc = np.stack([(u - k[0, 2]) / k[0, 0], (v - k[1, 2]) / k[1, 1], np.ones_like(u, float)], -1)  # z = 1
     dw = dc @ t[:3, :3].T
@@ -58,12 +60,15 @@ def render(cam: str, box_centre, box_half, box_rgb=(200, 40, 40), h=schema.IMAGE
     return rgb, depth[..., None].astype(np.float32), k, t
 
 
-def frame(box_centre=(0.2, 0.05, 0.9), box_half=0.08, drawer="top", seed=0) -> dict:
-    """One dataset frame with schema keys (numpy, LeRobot's HWC image layout) plus 'task'."""
+def frame(box_centre=(0.2, 0.05, 0.9), box_half=0.08, drawer="top", seed=0, cameras: dict | None = None) -> dict:
+    """One dataset frame with schema keys (numpy, LeRobot's HWC image layout) plus 'task'. `cameras` maps a
+    camera name to (eye, (height, width)); default the schema's four at EYES, 128x128."""
     rng = np.random.default_rng(seed)
     out = {}
-    for cam in schema.CAMERAS:
-        rgb, depth, k, t = render(cam, box_centre, box_half)
+    if cameras is None:
+        cameras = {cam: (EYES[cam], (schema.IMAGE_HEIGHT, schema.IMAGE_WIDTH)) for cam in schema.CAMERAS}
+    for cam, (eye, (h, w)) in cameras.items():
+        rgb, depth, k, t = render(cam, box_centre, box_half, h=h, w=w, eye=eye)
         out[schema.rgb_key(cam)] = rgb
         out[schema.depth_key(cam)] = depth
         out[schema.intrinsics_key(cam)] = k.astype(np.float32).reshape(9)

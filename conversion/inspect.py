@@ -26,7 +26,7 @@ def fused_cloud(item: dict, bounds) -> tuple[np.ndarray, np.ndarray]:
     from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
     from lerobot_peract3d.observation import batch_to_points
 
-    obs = batch_to_points(item, PerAct3DConfig(device="cpu", scene_bounds=list(bounds)))
+    obs = batch_to_points(item, PerAct3DConfig(device="cpu", scene_bounds=list(bounds), depth_unit="m"))
     pts, cols = obs.points[0], (obs.colors[0] + 1) / 2
     lo, hi = torch.tensor(bounds[:3]), torch.tensor(bounds[3:])
     keep = obs.valid[0] & ((pts >= lo) & (pts < hi)).all(-1)
@@ -53,7 +53,7 @@ def log_episode_to_rerun(ds, bounds, path: Path, episode: int, stride: int = 1) 
         rec.set_time("frame_index", sequence=int(item["frame_index"]))
         pts, cols = fused_cloud(item, bounds)
         rec.log("world/cloud", rr.Points3D(pts, colors=cols, radii=0.002))
-        for cam in schema.CAMERAS:
+        for cam in schema.rgbd_cameras(item):
             k = as_matrices(item[schema.intrinsics_key(cam)], 3, schema.intrinsics_key(cam))[0].numpy()
             cam_to_world = as_matrices(item[schema.extrinsics_key(cam)], 4, schema.extrinsics_key(cam))[0].numpy()
             rgb = (item[schema.rgb_key(cam)].permute(1, 2, 0).clamp(0, 1).numpy() * 255).astype(np.uint8)  # (H, W, 3)

@@ -28,21 +28,47 @@ class SchemaError(ValueError):
 
 def dataset_metadata(root: Path) -> dict:
     """Our dataset-level facts: meta/peract3d.json, or for a dataset that LeRobot's tools rewrote (which drop
-    that file), the same facts from the features' `info` (schema marker, frame selection)."""
+    that file), the same facts from the features' `info` (schema marker, source, bounds, frame selection)."""
     root = Path(root)
     path = root / METADATA_FILE
     if path.is_file():
-        return json.loads(path.read_text())
+        meta = json.loads(path.read_text())
+        meta.setdefault("source", schema.SOURCE_ROBOSUITE)  # datasets from before v3 are all the recorder's
+        return meta
     features = json.loads((root / "meta" / "info.json").read_text()).get("features", {})
-    marker = features.get(schema.intrinsics_key(schema.CAMERAS[0]), {}).get("info") or {}
+    cameras = [k[len(schema.rgb_key("")):] for k in features if k.startswith(schema.rgb_key("")) and
+               schema.intrinsics_key(k[len(schema.rgb_key("")):]) in features]
+    marker = features.get(schema.intrinsics_key(cameras[0]), {}).get("info") or {} if cameras else {}
     if "schema" not in marker:
         raise SchemaError(f"{root} is not a peract3d dataset ({METADATA_FILE} is missing and its features carry "
                           f"no peract3d schema marker)")
     selection = features.get(schema.IS_KEYFRAME_KEY, {}).get("info") or {}
+    action_info = features.get(schema.ACTION_KEY, {}).get("info") or {}
     return {"schema": marker["schema"], "version": marker.get("schema_version"),
+            "source": action_info.get("source", schema.SOURCE_ROBOSUITE),
             "frames": selection.get("frames", "all"), "every": selection.get("every"),
-            "workspace_bounds": list(schema.WORKSPACE_BOUNDS), "cameras": list(schema.CAMERAS),
-            "rgb_video": features.get(schema.rgb_key(schema.CAMERAS[0]), {}).get("dtype") == "video"}
+            "workspace_bounds": action_info.get(schema.SCENE_BOUNDS_INFO, list(schema.WORKSPACE_BOUNDS)),
+            "cameras": cameras, "rgb_video": features.get(schema.rgb_key(cameras[0]), {}).get("dtype") == "video"}
+
+
+def write_dataset_metadata(root: Path, meta: dict) -> None:
+    """meta/peract3d.json, written whole or not at all."""
+    tmp = Path(root) / (METADATA_FILE + ".tmp")
+    tmp.write_text(json.dumps({"schema": SCHEMA_NAME, "version": SCHEMA_VERSION, **meta}, indent=2))
+    tmp.replace(Path(root) / METADATA_FILE)
+
+
+def dataset_cameras(root: Path) -> dict[str, tuple[int, int]]:
+    """Camera name -> (height, width) of a peract3d dataset, in its declared order."""
+    root = Path(root)
+    features = json.loads((root / "meta" / "info.json").read_text()).get("features", {})
+    cams = {}
+    for cam in dataset_metadata(root).get("cameras", []):
+        ft = features.get(schema.rgb_key(cam))
+        if ft is None:
+            raise SchemaError(f"{root} declares camera {cam!r} but has no feature {schema.rgb_key(cam)!r}")
+        cams[cam] = (int(ft["shape"][0]), int(ft["shape"][1]))
+    return cams
 
 
 def check_schema(root: Path) -> None:
@@ -53,8 +79,11 @@ def check_schema(root: Path) -> None:
     if meta.get("schema") != SCHEMA_NAME or version not in schema.READABLE_SCHEMA_VERSIONS:
         raise SchemaError(f"{root} has schema {meta.get('schema')!r} v{version}, this code reads "
                           f"{SCHEMA_NAME!r} v{schema.READABLE_SCHEMA_VERSIONS} and writes v{SCHEMA_VERSION}")
+    if meta["source"] not in schema.SOURCES:
+        raise SchemaError(f"{root} has source {meta['source']!r}; expected one of {schema.SOURCES}")
     info = json.loads((root / "meta" / "info.json").read_text())
-    expected = {k: ft for k, ft in schema.dataset_features(use_videos=meta.get("rgb_video", False)).items()
+    expected = {k: ft for k, ft in schema.dataset_features(use_videos=meta.get("rgb_video", False),
+                                                           cameras=dataset_cameras(root), source=meta["source"]).items()
                 if schema.FEATURES_SINCE.get(k, 0) <= version}
     missing = sorted(set(expected) - set(info.get("features", {})))
     if missing:

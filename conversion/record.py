@@ -12,9 +12,6 @@ seed after checking the dataset's files. SIGINT is deferred while an episode is 
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import shutil
 import signal
 import sys
 import time
@@ -25,15 +22,14 @@ import numpy as np
 from tqdm import tqdm
 
 from conversion.reader import (
-    METADATA_FILE, SCHEMA_NAME, SCHEMA_VERSION, SchemaError, check_schema, dataset_metadata, dataset_problems,
-    frame_selection,
-    recorded_seeds,
+    SCHEMA_VERSION, SchemaError, check_schema, dataset_metadata, dataset_problems, frame_selection, recorded_seeds,
+    write_dataset_metadata,
 )
 from conversion.staging import (
-    LockedError, commit_staged, fault_point, recover, root_lock, scratch_datasets_cache, staging_dir,
+    LockedError, commit_staged, recover, root_lock, scratch_datasets_cache, stage_episode, staging_dir,
 )
 from lerobot_peract3d import schema
-from lerobot_peract3d.keyframes import next_keyframe_index
+from lerobot_peract3d.keyframes import next_keyframe_index, replay_frames
 
 MAX_ATTEMPTS_PER_EPISODE = 5
 FRAME_MODES = ("all", "keyframes", "keyframes-en-route")
@@ -149,15 +145,15 @@ def check_writable(folder: Path) -> None:
 
 
 def kept_frames(demo, frames: str, every: int) -> list[int]:
-    """Frame indices to store: all, or PerAct's replay (the first frame, every keyframe, every N-th frame), or
-    that replay without the frames that have already arrived at their next keyframe (Demo.arrived_frames).
+    """Frame indices to store: all, or PerAct's replay (keyframes.replay_frames), or that replay without the
+    frames that have already arrived at their next keyframe (Demo.arrived_frames).
 
     Evaluation observes the arm at rest at a keyframe; with all frames, ~95% of the rows are mid-motion and the
     settled rows just before a keyframe look like the keyframe itself but target it instead of the next one.
     """
     if frames == "all":
         return list(range(demo.num_frames))
-    keep = sorted({0, *demo.keyframes, *range(0, demo.num_frames, every)})
+    keep = replay_frames(demo.num_frames, demo.keyframes, every)
     if frames == "keyframes-en-route":
         arrived = demo.arrived_frames()
         keep = [t for t in keep if not arrived[t]]
@@ -165,13 +161,11 @@ def kept_frames(demo, frames: str, every: int) -> list[int]:
 
 
 def write_metadata(root: Path, use_videos: bool, frames: str = "all", every: int | None = None) -> None:
-    meta = {"frames": frames, "every": every if frames in KEYFRAME_MODES else None, "schema": SCHEMA_NAME, "version": SCHEMA_VERSION, "workspace_bounds": list(schema.WORKSPACE_BOUNDS),
-            "cameras": list(schema.CAMERAS), "conditions": list(schema.CONDITIONS), "drawers": list(schema.DRAWERS),
-            "rgb_video": use_videos, "depth_unit": "m", "extrinsics": "camera-to-world, OpenCV axes, row-major 4x4",
-            "intrinsics": "row-major 3x3, pixel (u, v) = (column, row)"}
-    tmp = root / (METADATA_FILE + ".tmp")
-    tmp.write_text(json.dumps(meta, indent=2))
-    tmp.replace(root / METADATA_FILE)
+    write_dataset_metadata(root, {
+        "source": schema.SOURCE_ROBOSUITE, "frames": frames, "every": every if frames in KEYFRAME_MODES else None,
+        "workspace_bounds": list(schema.WORKSPACE_BOUNDS), "cameras": list(schema.CAMERAS),
+        "conditions": list(schema.CONDITIONS), "drawers": list(schema.DRAWERS), "rgb_video": use_videos,
+        "depth_unit": "m", "extrinsics": schema.EXTRINSICS_CONVENTION, "intrinsics": schema.INTRINSICS_CONVENTION})
 
 
 def demo_frames(demo, keep: list[int] | None = None) -> list[dict]:
@@ -225,26 +219,12 @@ def sigint_deferred():
 
 
 def write_episode(args: argparse.Namespace, demo, index: int) -> int:
-    """Write one demo as a one-episode dataset in the staging folder and commit it there by rename; returns
-    the rows stored. A kill leaves either nothing or a `tmp-*` folder that the next run discards."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
+    """Stage one demo as a finished one-episode dataset (conversion.staging.stage_episode); returns its rows."""
     rows = demo_frames(demo, kept_frames(demo, args.frames, args.every))
-    stage = staging_dir(args.root)
-    work, done = stage / f"tmp-{index:06d}", stage / f"episode-{index:06d}"
-    shutil.rmtree(work, ignore_errors=True)
-    stage.mkdir(parents=True, exist_ok=True)
-    ds = LeRobotDataset.create(args.repo_id, fps=schema.FPS, features=schema.dataset_features(args.video, args.frames, args.every),
-                               root=work, robot_type="panda", use_videos=args.video, image_writer_threads=4)
-    for row in rows:
-        ds.add_frame(row)
-    ds.save_episode()
-    ds.finalize()
-    write_metadata(work, args.video, args.frames, args.every)
-    fault_point("episode_written")
-    os.replace(work, done)
-    fault_point("episode_staged")
-    return len(rows)
+    return stage_episode(args.root, args.repo_id, index, rows,
+                         features=schema.dataset_features(args.video, args.frames, args.every),
+                         fps=schema.FPS, robot_type="panda", use_videos=args.video,
+                         write_metadata=lambda work: write_metadata(work, args.video, args.frames, args.every))
 
 
 def record(args: argparse.Namespace) -> dict:

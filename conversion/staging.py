@@ -76,6 +76,35 @@ def fault_point(stage: str) -> None:
         os.kill(os.getpid(), signal.SIGKILL)
 
 
+def stage_episode(root: Path, repo_id: str, index: int, rows: list[dict], *, features: dict, fps: int,
+                  robot_type: str, use_videos: bool, write_metadata) -> int:
+    """Write one episode's rows as a one-episode LeRobot dataset in the staging folder and commit it there by
+    rename; returns the rows stored. A kill leaves either nothing or a `tmp-*` folder that the next run discards.
+    `write_metadata(folder)` adds our meta/peract3d.json to the episode before it is committed."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    stage = staging_dir(root)
+    work, done = stage / f"tmp-{index:06d}", stage / f"episode-{index:06d}"
+    shutil.rmtree(work, ignore_errors=True)
+    stage.mkdir(parents=True, exist_ok=True)
+    try:
+        ds = LeRobotDataset.create(repo_id, fps=fps, features=features, root=work, robot_type=robot_type,
+                                   use_videos=use_videos, image_writer_threads=4)
+        for row in rows:
+            ds.add_frame(row)
+        ds.save_episode()
+        ds.finalize()
+        write_metadata(work)
+    except BaseException:
+        shutil.rmtree(work, ignore_errors=True)
+        _remove_if_empty(stage)
+        raise
+    fault_point("episode_written")
+    os.replace(work, done)
+    fault_point("episode_staged")
+    return len(rows)
+
+
 def commit_staged(root: Path, repo_id: str) -> int:
     """Merge `root` (when it exists) and every staged episode into one dataset with LeRobot's own file packing
     (aggregate_datasets), then swap it in by rename. Returns the episodes committed.

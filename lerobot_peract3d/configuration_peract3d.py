@@ -1,7 +1,7 @@
 """PerAct3DConfig: Perceiver-Actor with the paper's masked 3D voxel reconstruction, as a LeRobot policy.
 
 Import-cheap on purpose (the plugin's discovery module imports it): only lerobot's config classes and schema.
-Defaults are the paper's: 100^3 grid over schema.WORKSPACE_BOUNDS, 5^3 patches, 64 latents x 64, 6 self-attention
+Defaults are the paper's: 100^3 grid over the dataset's scene bounds, 5^3 patches, 64 latents x 64, 6 self-attention
 layers, 5 deg rotation bins, masked reconstruction (80% of patches on 50% of samples).
 """
 
@@ -41,8 +41,13 @@ class PerAct3DConfig(PreTrainedConfig):
     Args:
         n_obs_steps: frames per observation; PerAct uses the current one only (must be 1).
         normalization_mapping: LeRobot's per-feature-type normalization; IDENTITY keeps metres and pixels.
-        cameras: which of schema.CAMERAS to fuse (PerAct: front, left/right shoulder, wrist).
+        cameras: the cameras to fuse, by the dataset's names; None: every camera the features give RGB, depth
+            and calibration for (schema.CAMERAS when the policy is built without features).
         scene_bounds: workspace box (x_min, y_min, z_min, x_max, y_max, z_max), world metres; a 1 m cube as PerAct.
+            None: the bounds the dataset records (its action feature's info), schema.WORKSPACE_BOUNDS without one.
+        depth_unit: the unit depth maps reach the policy in, "m" or "mm"; None: what LeRobot's reader returns for
+            the dataset (its `depth_unit` info and `depth_output_unit`), "m" without a dataset. A batch that
+            declares its own unit (schema.DEPTH_SCALE_KEY, as the eval env does) overrides it.
         voxel_size: voxels per axis of the grid (paper: 100, i.e. 1 cm voxels).
         patch_size: voxels per patch edge (paper: 5, so 20^3 = 8000 patches).
         max_depth_m: depth at or beyond this, metres, is no return (sky, far wall) and is never voxelized.
@@ -106,8 +111,9 @@ class PerAct3DConfig(PreTrainedConfig):
     push_to_hub: bool = False
 
     # observation space
-    cameras: list[str] = field(default_factory=lambda: list(schema.CAMERAS))
-    scene_bounds: list[float] = field(default_factory=lambda: list(schema.WORKSPACE_BOUNDS))
+    cameras: list[str] | None = None  # None: every camera of the dataset with RGB, depth and calibration
+    scene_bounds: list[float] | None = None  # None: the dataset's recorded bounds
+    depth_unit: str | None = None  # None: the unit LeRobot's reader returns the dataset's depth in
     voxel_size: int = 100  # voxels per axis
     patch_size: int = 5  # voxels per patch edge: 100 / 5 = 20 -> 8000 patches
     max_depth_m: float = schema.MAX_DEPTH_M
@@ -189,9 +195,12 @@ class PerAct3DConfig(PreTrainedConfig):
             raise ValueError(f"mask_scope must be one of {MASK_SCOPES}; got {self.mask_scope!r}")
         if self.voxel_size % self.patch_size:
             raise ValueError(f"voxel_size {self.voxel_size} must be a multiple of patch_size {self.patch_size}")
-        if len(self.scene_bounds) != 6:
-            raise ValueError(f"scene_bounds must be 6 numbers (x_min, y_min, z_min, x_max, y_max, z_max); "
-                             f"got {self.scene_bounds}")
+        if self.scene_bounds is not None:
+            check_scene_bounds(self.scene_bounds, "scene_bounds")
+        if self.depth_unit is not None and self.depth_unit not in schema.DEPTH_UNITS:
+            raise ValueError(f"depth_unit must be one of {tuple(schema.DEPTH_UNITS)}; got {self.depth_unit!r}")
+        if self.cameras is not None and not self.cameras:
+            raise ValueError("cameras is empty: name at least one camera, or leave it None to fuse every camera")
         if self.decoder not in ("local", "query"):
             raise ValueError(f"decoder must be 'local' or 'query'; got {self.decoder!r}")
         if self.inference_patches < 1:
@@ -217,9 +226,6 @@ class PerAct3DConfig(PreTrainedConfig):
         for name in ("occupancy_class_weight", "patch_occupancy_class_weight"):
             if not 0.0 < getattr(self, name) < 1.0:
                 raise ValueError(f"{name} must be in (0, 1); got {getattr(self, name)}")
-        unknown = [c for c in self.cameras if c not in schema.CAMERAS]
-        if unknown:
-            raise ValueError(f"unknown cameras {unknown}; schema.CAMERAS = {schema.CAMERAS}")
 
     def get_optimizer_preset(self) -> AdamWConfig:
         return FusedAdamWConfig(lr=self.optimizer_lr, weight_decay=self.optimizer_weight_decay,
@@ -233,28 +239,73 @@ class PerAct3DConfig(PreTrainedConfig):
             peak_lr=self.optimizer_lr, decay_lr=self.scheduler_decay_lr)
 
     def required_input_keys(self) -> list[str]:
-        """Every observation key the policy reads, in a stable order."""
+        """Every observation key the policy reads, in a stable order (cameras must be resolved)."""
         keys = []
-        for cam in self.cameras:
+        for cam in self.resolved_cameras():
             keys += [schema.rgb_key(cam), schema.depth_key(cam), schema.intrinsics_key(cam), schema.extrinsics_key(cam)]
         return keys + [schema.STATE_KEY]
 
+    def resolved_cameras(self) -> list[str]:
+        if self.cameras is None:
+            raise ValueError("cameras are not resolved yet: build the policy with the dataset's features, or set "
+                             "cameras")
+        return list(self.cameras)
+
     def validate_features(self) -> None:
-        """Check the dataset/env provides every camera's rgb, depth and calibration, and the state."""
+        """Pick the cameras (all that have RGB, depth and calibration, unless named) and check the dataset/env
+        provides each one's RGB, depth and calibration, and the state."""
         have = self.input_features or {}
+        if self.cameras is None:
+            self.cameras = schema.rgbd_cameras(have)
+            if not self.cameras:
+                raise ValueError(
+                    f"the dataset/env features have no camera with RGB, depth and calibration (peract3d needs, per "
+                    f"camera C: {schema.rgb_key('C')}, {schema.depth_key('C')}, {schema.intrinsics_key('C')}, "
+                    f"{schema.extrinsics_key('C')}); have {sorted(have)}")
         missing = [k for k in self.required_input_keys() if k not in have]
         if missing:
             raise ValueError(f"peract3d needs input features {missing}, missing from the dataset/env features "
-                             f"(have {sorted(have)})")
+                             f"(have {sorted(have)}); cameras with all four: {schema.rgbd_cameras(have)}")
         for cam in self.cameras:
             for key, n in ((schema.intrinsics_key(cam), 9), (schema.extrinsics_key(cam), 16)):
                 shape = tuple(have[key].shape)
                 if int(_prod(shape)) != n:
                     raise ValueError(f"{key} must hold {n} floats; the features declare shape {shape}")
+        state = tuple(have[schema.STATE_KEY].shape)
+        if state != (schema.STATE_DIM,):
+            raise ValueError(f"{schema.STATE_KEY} must be ({schema.STATE_DIM},) {schema.STATE_NAMES}; the features "
+                             f"declare {state}")
         if self.output_features and schema.ACTION_KEY in self.output_features:
             shape = tuple(self.output_features[schema.ACTION_KEY].shape)
             if shape != (schema.ACTION_DIM,):
                 raise ValueError(f"{schema.ACTION_KEY} must be ({schema.ACTION_DIM},) {schema.ACTION_NAMES}; got {shape}")
+
+    def adopt_dataset(self, dataset_meta) -> None:
+        """Take the scene bounds and the depth unit from a LeRobot dataset's metadata, where not set; a set value
+        that contradicts the dataset's depth unit is refused (its depth would be read 1000x off)."""
+        from lerobot_peract3d.dataset_contract import dataset_scene_bounds, reader_depth_unit
+
+        if self.scene_bounds is None:
+            self.scene_bounds = dataset_scene_bounds(dataset_meta.features)
+        units = {reader_depth_unit(dataset_meta, schema.depth_key(cam)) for cam in self.resolved_cameras()}
+        if len(units) != 1:
+            raise ValueError(f"the cameras' depth maps reach the policy in different units {sorted(units)}; "
+                             f"record them in one unit")
+        unit = units.pop()
+        if self.depth_unit is not None and self.depth_unit != unit:
+            raise ValueError(f"depth_unit={self.depth_unit!r}, but LeRobot's reader returns this dataset's depth in "
+                             f"{unit!r}: drop --policy.depth_unit, or read with --dataset.depth_output_unit="
+                             f"{self.depth_unit}")
+        self.depth_unit = unit
+
+    def fill_defaults(self) -> None:
+        """Without a dataset: the recorder's rig, workspace and unit (what the eval env sends)."""
+        if self.cameras is None:
+            self.cameras = list(schema.CAMERAS)
+        if self.scene_bounds is None:
+            self.scene_bounds = list(schema.WORKSPACE_BOUNDS)
+        if self.depth_unit is None:
+            self.depth_unit = "m"
 
     @property
     def observation_delta_indices(self) -> None:
@@ -267,6 +318,18 @@ class PerAct3DConfig(PreTrainedConfig):
     @property
     def reward_delta_indices(self) -> None:
         return None
+
+
+def check_scene_bounds(bounds, name: str) -> list[float]:
+    """`bounds` as 6 floats (x_min, y_min, z_min, x_max, y_max, z_max), each max above its min."""
+    import math
+
+    values = [float(x) for x in bounds]
+    if len(values) != 6 or not all(math.isfinite(x) for x in values) or any(
+            values[i + 3] <= values[i] for i in range(3)):
+        raise ValueError(f"{name} must be 6 finite numbers (x_min, y_min, z_min, x_max, y_max, z_max) with each max "
+                         f"above its min; got {list(bounds)}")
+    return values
 
 
 def _prod(shape) -> int:

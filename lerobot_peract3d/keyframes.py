@@ -99,6 +99,13 @@ def peract_time(keyframes_reached):
     return 1.0 - 2.0 * np.minimum(keyframes_reached, MAX_KEYFRAMES) / MAX_KEYFRAMES
 
 
+def replay_frames(num_frames: int, keyframes: list[int], every: int) -> list[int]:
+    """PerAct's demo augmentation: the first frame, every keyframe and every `every`-th frame, in order."""
+    if every < 1:
+        raise ValueError(f"every must be at least 1, got {every}")
+    return sorted({0, *keyframes, *range(0, num_frames, every)})
+
+
 def next_keyframe_index(num_frames: int, keyframes: list[int]) -> np.ndarray:
     """For every frame, the first keyframe strictly after it (the last keyframe for frames at or past it)."""
     if not keyframes:

@@ -53,6 +53,9 @@ class PerAct3DPolicy(PreTrainedPolicy):
         super().__init__(config)
         if config.input_features:
             config.validate_features()
+        if dataset_meta is not None:
+            config.adopt_dataset(dataset_meta)
+        config.fill_defaults()
         self.voxelizer = Voxelizer(config.scene_bounds, config.voxel_size, config.patch_size)
         self.codec = ActionCodec(config.scene_bounds, config.voxel_size, config.rotation_resolution_deg)
         self.model = PerAct3DNetwork(NetworkConfig.from_policy_config(config, self.codec.num_rotation_bins))

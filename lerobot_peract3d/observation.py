@@ -1,9 +1,10 @@
 """A LeRobot batch -> the fused point cloud the voxelizer takes: the one place that reads cameras, depth and
 calibration (the policy, its benchmarks and the dataset inspector all call `batch_to_points`).
 
-Batch contract (after LeRobot's processors), for every cam in config.cameras:
+Batch contract (after LeRobot's processors), for every cam in config.cameras (each camera its own H x W):
   schema.rgb_key(cam)         float (B, 3, H, W) in [0, 1] (uint8 is divided by 255)
-  schema.depth_key(cam)       float (B, 1, H, W) metres (the eval env's (B, H, W, 1) goes through its env processor)
+  schema.depth_key(cam)       float (B, 1, H, W) in config.depth_unit (the eval env's (B, H, W, 1) goes through
+                              its env processor); schema.DEPTH_SCALE_KEY, where present, gives metres per unit instead
   schema.intrinsics_key(cam)  (B, 9) or (B, 3, 3); schema.extrinsics_key(cam) (B, 16) or (B, 4, 4) cam-to-world, OpenCV
   schema.STATE_KEY            (B, 11), layout schema.STATE_SLICES
   "task"                      list[str] (a single str is accepted)
@@ -24,8 +25,6 @@ from lerobot_peract3d.geometry import as_matrices, check_calibration, depth_to_w
 
 FINGER_SCALE = 25.0  # robosuite Panda finger qpos spans ~[0, 0.04] m: scaled to ~[0, 1]
 PROPRIO_GRIPPER_OPEN, PROPRIO_FINGERS = 0, slice(1, 3)  # PointObservation.proprio's layout (then time)
-MILLIMETRE_HINT = 20.0  # a typical depth above this many "metres" may be millimetres (LeRobot's default unit)
-DEPTH_UNIT_PIXEL_STRIDE = 8  # the unit test reads every 8th pixel per axis: 1/64 of the depth is plenty
 
 
 @dataclass
@@ -39,13 +38,22 @@ class PointObservation:
 
 def batch_to_points(batch: dict, cfg: PerAct3DConfig, device: torch.device | str = "cpu") -> PointObservation:
     """A LeRobot batch (see the module docstring) -> the fused point cloud, proprio and instructions, on `device`.
-    Every camera is back-projected in one batched call. Raises, naming the key or camera, on anything unusable."""
-    for key in cfg.required_input_keys():
+    Cameras of one image size are back-projected in one batched call. Raises, naming the key or camera, on
+    anything unusable. `cfg.cameras` None fuses every camera the batch has RGB, depth and calibration for."""
+    cameras = cfg.cameras if cfg.cameras is not None else schema.rgbd_cameras(batch)
+    if not cameras:
+        raise KeyError(f"batch has no camera with RGB, depth and calibration (have {sorted(batch)})")
+    required = [k for cam in cameras for k in (schema.rgb_key(cam), schema.depth_key(cam), schema.intrinsics_key(cam),
+                                              schema.extrinsics_key(cam))] + [schema.STATE_KEY]
+    for key in required:
         if key not in batch:
-            raise KeyError(f"batch is missing {key!r} (peract3d reads {cfg.required_input_keys()})")
+            raise KeyError(f"batch is missing {key!r} (peract3d reads {required})")
     dev = device
-    rgbs, depths, ks, ts = [], [], [], []
-    for cam in cfg.cameras:
+    metres_per_unit = _depth_scale(batch, cfg, dev)  # (B or 1, 1, 1, 1)
+    lo = torch.tensor(cfg.scene_bounds[:3], device=dev)
+    hi = torch.tensor(cfg.scene_bounds[3:], device=dev)
+    rgbs, depths, ks, ts = {}, {}, {}, {}
+    for cam in cameras:
         rgb = _image(batch[schema.rgb_key(cam)], 3, schema.rgb_key(cam)).to(dev)  # (B, 3, H, W)
         if rgb.dtype == torch.uint8:
             rgb = rgb.float() / 255.0
@@ -58,43 +66,43 @@ def batch_to_points(batch: dict, cfg: PerAct3DConfig, device: torch.device | str
             raise ValueError(f"{schema.rgb_key(cam)} holds an empty batch (batch size 0)")
         if not torch.isfinite(rgb).all():
             raise ValueError(f"{schema.rgb_key(cam)} holds non-finite values (NaN or inf)")
-        ks.append(as_matrices(batch[schema.intrinsics_key(cam)], 3, schema.intrinsics_key(cam), b).to(dev))
-        ts.append(as_matrices(batch[schema.extrinsics_key(cam)], 4, schema.extrinsics_key(cam), b).to(dev))
-        check_calibration(ks[-1], ts[-1], rgb.shape[-2], rgb.shape[-1], schema.intrinsics_key(cam),
+        ks[cam] = as_matrices(batch[schema.intrinsics_key(cam)], 3, schema.intrinsics_key(cam), b).to(dev)
+        ts[cam] = as_matrices(batch[schema.extrinsics_key(cam)], 4, schema.extrinsics_key(cam), b).to(dev)
+        check_calibration(ks[cam], ts[cam], rgb.shape[-2], rgb.shape[-1], schema.intrinsics_key(cam),
                           schema.extrinsics_key(cam))
-        rgbs.append(rgb.float())
-        depths.append(depth)
-    b = rgbs[0].shape[0]
-    shapes = {tuple(r.shape) for r in rgbs}
-    if len(shapes) != 1:
-        raise ValueError(f"all cameras must share one image size and batch size; got {sorted(shapes)}")
-    c, (h, w) = len(cfg.cameras), rgbs[0].shape[-2:]
-    depth = torch.stack(depths, 1).reshape(b * c, 1, h, w)  # (B*C, 1, H, W)
-    k, t = torch.stack(ks, 1).flatten(0, 1), torch.stack(ts, 1).flatten(0, 1)  # (B*C, 3, 3), (B*C, 4, 4)
-    lo = torch.tensor(cfg.scene_bounds[:3], device=dev)
-    hi = torch.tensor(cfg.scene_bounds[3:], device=dev)
-
-    def cloud(d: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        pts = depth_to_world_points(d, k, t).reshape(b, c * h * w, 3)  # (B, C*H*W, 3)
-        ok = valid_depth_mask(d, cfg.max_depth_m).reshape(b, c * h * w)
-        return pts, ok, ok & ((pts >= lo) & (pts < hi)).all(-1)  # points, valid, in the workspace
-
-    points, valid, usable = cloud(depth)
-    if _maybe_millimetres(depths):
-        mm = cloud(depth * 1e-3)
-        if int(mm[2].sum()) > int(usable.sum()):  # millimetres put more of the scene in the workspace
-            points, valid, usable = mm
+        rgbs[cam], depths[cam] = rgb.float(), depth * metres_per_unit
+    sizes = {cam: rgbs[cam].shape[0] for cam in cameras}
+    if len(set(sizes.values())) != 1:
+        raise ValueError(f"the cameras hold different batch sizes: {sizes}")
+    b = rgbs[cameras[0]].shape[0]
+    points, valid, colors = [], [], []
+    for group in _cameras_by_size(cameras, rgbs):  # cameras of one H x W, back-projected together
+        c, (h, w) = len(group), rgbs[group[0]].shape[-2:]
+        depth = torch.stack([depths[cam] for cam in group], 1).reshape(b * c, 1, h, w)  # (B*C, 1, H, W)
+        k = torch.stack([ks[cam] for cam in group], 1).flatten(0, 1)  # (B*C, 3, 3)
+        t = torch.stack([ts[cam] for cam in group], 1).flatten(0, 1)  # (B*C, 4, 4)
+        points.append(depth_to_world_points(depth, k, t).reshape(b, c * h * w, 3))  # (B, C*H*W, 3)
+        valid.append(valid_depth_mask(depth, cfg.max_depth_m).reshape(b, c * h * w))
+        rgb = torch.stack([rgbs[cam] for cam in group], 1)  # (B, C, 3, H, W)
+        colors.append(rgb.permute(0, 1, 3, 4, 2).reshape(b, c * h * w, 3) * 2.0 - 1.0)  # [-1, 1]
+    order = [cam for group in _cameras_by_size(cameras, rgbs) for cam in group]
+    points, valid, colors = torch.cat(points, 1), torch.cat(valid, 1), torch.cat(colors, 1)  # (B, N, ...)
+    usable = valid & ((points >= lo) & (points < hi)).all(-1)
     empty = (~usable.any(-1)).nonzero().flatten()
     if empty.numel():
         i = int(empty[0])
-        per_cam = usable[i].reshape(c, h * w).sum(-1).tolist()
-        per_cam_valid = valid[i].reshape(c, h * w).sum(-1).tolist()
+        counts, start = [], 0
+        for cam in order:
+            n = rgbs[cam].shape[-2] * rgbs[cam].shape[-1]
+            counts.append((cam, int(valid[i, start:start + n].sum()), int(usable[i, start:start + n].sum())))
+            start += n
+        unit = ("the batch's " + schema.DEPTH_SCALE_KEY) if schema.DEPTH_SCALE_KEY in batch else \
+            f"depth_unit={cfg.depth_unit!r}"
         raise ValueError(
             f"sample {i} has no valid depth point inside the workspace {tuple(cfg.scene_bounds)}: per camera, "
-            + ", ".join(f"{schema.depth_key(cam)}: {nv} valid pixels, {nu} in the workspace"
-                        for cam, nv, nu in zip(cfg.cameras, per_cam_valid, per_cam))
-            + " (depth all zero, negative or NaN, or extrinsics that put the cameras elsewhere)")
-    colors = torch.stack(rgbs, 1).permute(0, 1, 3, 4, 2).reshape(b, c * h * w, 3) * 2.0 - 1.0  # [-1, 1]
+            + ", ".join(f"{schema.depth_key(cam)}: {nv} valid pixels, {nu} in the workspace" for cam, nv, nu in counts)
+            + f" (depth all zero, negative or NaN, depth in another unit than {unit}, or extrinsics that put the "
+            "cameras elsewhere)")
 
     state = batch[schema.STATE_KEY].to(dev, torch.float32)
     if state.dim() == 1:
@@ -139,12 +147,22 @@ def _image(x: Tensor, channels: int, key: str) -> Tensor:
                      f"{tuple(x.shape)}{hint}")
 
 
-def _maybe_millimetres(depths: list[Tensor]) -> bool:
-    """LeRobot reads depth in millimetres unless told `depth_output_unit="m"`: a typical depth above
-    MILLIMETRE_HINT "metres" may be millimetres, and `batch_to_points` then keeps whichever unit puts more of the
-    scene inside the workspace. The unit is judged over all cameras together (LeRobot converts every depth key
-    alike): one camera alone can legitimately read hundreds of metres, the far plane, when it sees only sky."""
-    step = DEPTH_UNIT_PIXEL_STRIDE
-    sample = torch.cat([d[..., ::step, ::step].reshape(-1) for d in depths])
-    sample = sample[torch.isfinite(sample) & (sample > 0)]
-    return bool(sample.numel()) and float(sample.median()) > MILLIMETRE_HINT
+def _cameras_by_size(cameras: list[str], rgbs: dict[str, Tensor]) -> list[list[str]]:
+    """The cameras grouped by image size, groups in order of their first camera."""
+    groups: dict[tuple[int, int], list[str]] = {}
+    for cam in cameras:
+        groups.setdefault(tuple(rgbs[cam].shape[-2:]), []).append(cam)
+    return list(groups.values())
+
+
+def _depth_scale(batch: dict, cfg: PerAct3DConfig, device) -> Tensor:
+    """Metres per depth unit, (B or 1, 1, 1, 1): the batch's own declaration, else cfg.depth_unit."""
+    if schema.DEPTH_SCALE_KEY in batch:
+        scale = torch.as_tensor(batch[schema.DEPTH_SCALE_KEY], dtype=torch.float32, device=device).reshape(-1)
+        if not (torch.isfinite(scale).all() and (scale > 0).all()):
+            raise ValueError(f"{schema.DEPTH_SCALE_KEY} must be positive metres per depth unit; got {scale.tolist()}")
+        return scale.view(-1, 1, 1, 1)
+    if cfg.depth_unit not in schema.DEPTH_UNITS:
+        raise ValueError(f"the depth unit is not known (depth_unit={cfg.depth_unit!r}): set the config's depth_unit "
+                         f"to one of {tuple(schema.DEPTH_UNITS)}, or build the policy from the dataset's metadata")
+    return torch.full((1, 1, 1, 1), schema.DEPTH_UNITS[cfg.depth_unit], device=device)

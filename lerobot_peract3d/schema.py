@@ -65,6 +65,18 @@ def extrinsics_key(cam: str) -> str:
     return f"observation.{cam}_extrinsics"
 
 
+def rgbd_cameras(features) -> list[str]:
+    """The cameras, in the features' order, that have RGB, depth and both calibration keys (a dict keyed by
+    feature key: dataset features or policy features alike)."""
+    prefix = rgb_key("")
+    names = [k[len(prefix):] for k in features if k.startswith(prefix) and not k.endswith("_depth")]
+    return [c for c in names if all(k in features for k in (depth_key(c), intrinsics_key(c), extrinsics_key(c)))]
+
+
+# A batch may declare its depth maps' unit itself, in metres per unit ((B, 1) or (1,)): the eval env does, so a
+# policy trained on depth read in millimetres still reads the env's metres right
+DEPTH_SCALE_KEY = "observation.depth_scale_m"
+
 STATE_KEY = "observation.state"
 ACTION_KEY = "action"
 IS_KEYFRAME_KEY = "keyframe.is_keyframe"
@@ -78,19 +90,34 @@ EPISODE_CONDITION_KEY = "episode.condition"
 EPISODE_DRAWER_KEY = "episode.drawer"
 EPISODE_LABEL_KEYS = (EPISODE_SEED_KEY, EPISODE_CONDITION_KEY, EPISODE_DRAWER_KEY)
 
-# Our own metadata file in a dataset: the schema's name and version, workspace bounds, names, frame selection
+# Our own metadata file in a dataset: the schema's name and version, source, cameras, bounds, frame selection
 METADATA_FILE = "meta/peract3d.json"
 SCHEMA_NAME = "peract3d-drawer"
-SCHEMA_VERSION = 2  # 2 added SIM_TIME_KEY and the features' info (calibration convention, schema, frame selection)
-READABLE_SCHEMA_VERSIONS = (1, 2)
+# 2 added SIM_TIME_KEY and the features' info (calibration convention, schema, frame selection); 3 added the
+# source, per-camera image sizes, the depth unit and the scene bounds in the features' info
+SCHEMA_VERSION = 3
+READABLE_SCHEMA_VERSIONS = (1, 2, 3)
 FEATURES_SINCE = {SIM_TIME_KEY: 2}  # features a dataset of an older version lacks
+
+# Where a dataset's episodes come from: our robosuite recorder, or PerAct's / RLBench's stored demos
+SOURCE_ROBOSUITE = "robosuite_drawer"
+SOURCE_RLBENCH = "rlbench"
+SOURCES = (SOURCE_ROBOSUITE, SOURCE_RLBENCH)
+# per-frame labels of an imported RLBench episode: its episode folder's number and its variation
+EPISODE_SOURCE_INDEX_KEY = "episode.source_index"
+EPISODE_VARIATION_KEY = "episode.variation"
+RLBENCH_LABEL_KEYS = (EPISODE_SOURCE_INDEX_KEY, EPISODE_VARIATION_KEY)
+
+# Depth units LeRobot knows (its `depth_unit` feature info and `depth_output_unit` reader option)
+DEPTH_UNITS: dict[str, float] = {"m": 1.0, "mm": 1e-3}  # metres per unit
+SCENE_BOUNDS_INFO = "scene_bounds"  # the action feature's info entry that records the workspace
 
 # observation.state layout (11 floats)
 STATE_NAMES: tuple[str, ...] = (
     "eef_x", "eef_y", "eef_z",
     "eef_qx", "eef_qy", "eef_qz", "eef_qw",  # grip site orientation, xyzw
     "gripper_open",  # 1 open, 0 closed (the last commanded state)
-    "finger_left", "finger_right",  # robot0_gripper_qpos, metres
+    "finger_left", "finger_right",  # finger joints, metres, left >= 0 and right <= 0 (robot0_gripper_qpos's signs)
     "time",  # episode progress scaled to [-1, 1] as PerAct's proprio
 )
 STATE_DIM = len(STATE_NAMES)
@@ -130,33 +157,56 @@ INTRINSICS_CONVENTION = "row-major 3x3 pinhole K; pixel (u, v) = (column, row), 
 EXTRINSICS_CONVENTION = "camera-to-world, OpenCV camera axes (x right, y down, z forward), row-major 4x4, metres"
 
 
-def dataset_features(use_videos: bool = False, frames: str = "all", every: int | None = None) -> dict[str, dict]:
-    """LeRobotDataset v3 feature spec for recorded demos (shapes as LeRobot expects: images HWC).
+def default_cameras() -> dict[str, tuple[int, int]]:
+    """The recorder's rig: schema.CAMERAS at IMAGE_HEIGHT x IMAGE_WIDTH."""
+    return {cam: (IMAGE_HEIGHT, IMAGE_WIDTH) for cam in CAMERAS}
 
-    The calibration convention, our schema's name and the frame selection ride in the features' `info`, which
-    LeRobot's own tools (lerobot-edit-dataset, aggregate) carry over into the datasets they write."""
+
+def camera_features(cameras: dict[str, tuple[int, int]], use_videos: bool = False) -> dict[str, dict]:
+    """RGB, metric depth and calibration features for each camera (name -> (height, width)), as LeRobot expects
+    image shapes (HWC). Depth declares LeRobot's `is_depth_map` and `depth_unit`, so readers convert it right."""
     marker = {"schema": SCHEMA_NAME, "schema_version": SCHEMA_VERSION}
     rgb_dtype = "video" if use_videos else "image"
     feats: dict[str, dict] = {}
-    for cam in CAMERAS:
-        feats[rgb_key(cam)] = {"dtype": rgb_dtype, "shape": (IMAGE_HEIGHT, IMAGE_WIDTH, 3),
-                               "names": ["height", "width", "channels"]}
+    for cam, (h, w) in cameras.items():
+        feats[rgb_key(cam)] = {"dtype": rgb_dtype, "shape": (h, w, 3), "names": ["height", "width", "channels"]}
         # depth as lossless float32 images (metres): exact, and cheaper to decode than 12-bit HEVC
-        feats[depth_key(cam)] = {"dtype": "image", "shape": (IMAGE_HEIGHT, IMAGE_WIDTH, 1),
-                                 "names": ["height", "width", "channels"], "info": {"is_depth_map": True}}
+        feats[depth_key(cam)] = {"dtype": "image", "shape": (h, w, 1), "names": ["height", "width", "channels"],
+                                 "info": {"is_depth_map": True, "depth_unit": "m"}}
         feats[intrinsics_key(cam)] = {"dtype": "float32", "shape": (9,), "names": [f"K{i}{j}" for i in range(3) for j in range(3)],
                                       "info": {"convention": INTRINSICS_CONVENTION, **marker}}
         feats[extrinsics_key(cam)] = {"dtype": "float32", "shape": (16,), "names": [f"T{i}{j}" for i in range(4) for j in range(4)],
                                       "info": {"convention": EXTRINSICS_CONVENTION, **marker}}
+    return feats
+
+
+def dataset_features(use_videos: bool = False, frames: str = "all", every: int | None = None, *,
+                     cameras: dict[str, tuple[int, int]] | None = None,
+                     scene_bounds=WORKSPACE_BOUNDS, source: str = SOURCE_ROBOSUITE) -> dict[str, dict]:
+    """LeRobotDataset v3 feature spec of a peract3d dataset: the cameras (default: the recorder's rig), state,
+    next-keyframe action, keyframe bookkeeping and the source's per-episode labels.
+
+    The calibration convention, our schema's name, the scene bounds and the frame selection ride in the features'
+    `info`, which LeRobot's own tools (lerobot-edit-dataset, aggregate) carry over into the datasets they write,
+    and which the policy reads when it is built for a dataset."""
+    if source not in SOURCES:
+        raise ValueError(f"unknown source {source!r}; expected one of {SOURCES}")
+    feats = camera_features(default_cameras() if cameras is None else cameras, use_videos)
     feats[STATE_KEY] = {"dtype": "float32", "shape": (STATE_DIM,), "names": list(STATE_NAMES)}
-    feats[ACTION_KEY] = {"dtype": "float32", "shape": (ACTION_DIM,), "names": list(ACTION_NAMES)}
+    feats[ACTION_KEY] = {"dtype": "float32", "shape": (ACTION_DIM,), "names": list(ACTION_NAMES),
+                         "info": {"frame": "world, metres; xyzw quaternion",
+                                  SCENE_BOUNDS_INFO: [float(x) for x in scene_bounds], "source": source}}
     feats[IS_KEYFRAME_KEY] = {"dtype": "int64", "shape": (1,), "names": None,
                               "info": {"frames": frames, "every": every if frames != "all" else None}}
-    feats[SIM_TIME_KEY] = {"dtype": "float32", "shape": (1,), "names": None,
-                           "info": {"unit": "s", "meaning": "simulation time of the frame (frame index / fps); "
-                                    "timestamps count stored rows, which --frames keyframes thins"}}
     feats[NEXT_KEYFRAME_KEY] = {"dtype": "int64", "shape": (1,), "names": None}
-    feats[CONTROLLER_KEY] = {"dtype": "float32", "shape": (len(CONTROLLER_NAMES),), "names": list(CONTROLLER_NAMES)}
-    for key in EPISODE_LABEL_KEYS:
+    if source == SOURCE_ROBOSUITE:
+        feats[SIM_TIME_KEY] = {"dtype": "float32", "shape": (1,), "names": None,
+                               "info": {"unit": "s", "meaning": "simulation time of the frame (frame index / fps); "
+                                        "timestamps count stored rows, which --frames keyframes thins"}}
+        feats[CONTROLLER_KEY] = {"dtype": "float32", "shape": (len(CONTROLLER_NAMES),), "names": list(CONTROLLER_NAMES)}
+        label_keys = EPISODE_LABEL_KEYS
+    else:
+        label_keys = RLBENCH_LABEL_KEYS
+    for key in label_keys:
         feats[key] = {"dtype": "int64", "shape": (1,), "names": None}
     return feats

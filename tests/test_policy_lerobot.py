@@ -175,9 +175,12 @@ def test_errors_name_the_key(dataset):
     del bad["task"]
     with pytest.raises(KeyError, match="task"):
         policy.select_action(bad)
-    mm = dict(good)  # depth read in LeRobot's default unit: every camera in millimetres, converted
+    mm = dict(good)  # depth in millimetres is never guessed: undeclared, it is refused with the unit named
     for cam in schema.CAMERAS:
         mm[schema.depth_key(cam)] = mm[schema.depth_key(cam)] * 1000.0
+    with pytest.raises(ValueError, match="depth in another unit than depth_unit='m'"):
+        policy.select_action(mm)
+    mm[schema.DEPTH_SCALE_KEY] = torch.full((2, 1), 1e-3)  # declared by the batch, as the eval env does
     torch.testing.assert_close(policy.select_action(mm), policy.select_action(good))
     sky = dict(good)  # a camera that sees only sky reads the far plane (530 m in our world): metres, not mm
     sky[schema.depth_key("wrist")] = torch.full_like(good[schema.depth_key("wrist")], 460.0)
@@ -194,13 +197,40 @@ def test_errors_name_the_key(dataset):
 
 
 def test_missing_features_are_refused(dataset):
+    """A camera without calibration is not fused by default, and refused when named."""
     features = {k: v for k, v in dataset.meta.features.items() if k != schema.extrinsics_key("wrist")}
     from lerobot.utils.feature_utils import dataset_to_policy_features
 
+    policy_features = {k: f for k, f in dataset_to_policy_features(features).items() if k != schema.ACTION_KEY}
     cfg = PerAct3DConfig(**TINY_POLICY)
-    cfg.input_features = {k: f for k, f in dataset_to_policy_features(features).items() if k != schema.ACTION_KEY}
+    cfg.input_features = policy_features
+    cfg.validate_features()
+    assert cfg.cameras == ["front", "left_shoulder", "right_shoulder"]
+    cfg = PerAct3DConfig(**TINY_POLICY, cameras=["front", "wrist"])
+    cfg.input_features = policy_features
     with pytest.raises(ValueError, match="observation.wrist_extrinsics"):
         cfg.validate_features()
+    cfg = PerAct3DConfig(**TINY_POLICY)
+    cfg.input_features = {k: f for k, f in policy_features.items() if "intrinsics" not in k}
+    with pytest.raises(ValueError, match="no camera with RGB, depth and calibration"):
+        cfg.validate_features()
+
+
+def test_depth_unit_and_bounds_come_from_the_dataset(dataset):
+    """Read in LeRobot's default unit (millimetres), the policy learns so from the metadata and reads the same
+    scene; a contradicting --policy.depth_unit is refused; the bounds are the dataset's own."""
+    in_mm = LeRobotDataset(dataset.repo_id, root=dataset.root)  # depth_output_unit defaults to "mm"
+    cfg_m, policy_m, pre, _ = build(dataset)
+    cfg_mm, policy_mm, _, _ = build(in_mm)
+    assert (cfg_m.depth_unit, cfg_mm.depth_unit) == ("m", "mm")
+    assert cfg_mm.scene_bounds == list(schema.WORKSPACE_BOUNDS)
+    policy_mm.load_state_dict(policy_m.state_dict())
+    policy_m.eval(), policy_mm.eval()
+    batch_m, batch_mm = pre(first_batch(dataset, 2)), pre(first_batch(in_mm, 2))
+    assert batch_mm[schema.depth_key("front")].max() > 100  # millimetres reach the policy
+    torch.testing.assert_close(policy_mm.select_action(batch_mm), policy_m.select_action(batch_m))
+    with pytest.raises(ValueError, match="depth_unit='m', but LeRobot's reader returns this dataset's depth in 'mm'"):
+        build(in_mm, depth_unit="m")
 
 
 def _with(good: dict, **changes) -> dict:

@@ -37,7 +37,7 @@ def parse(path: Path, args=()) -> TrainPipelineConfig:
 
 
 def test_table1_configs_parse_and_share_hyperparameters():
-    assert sorted(p.stem for p in (REPO / "configs").glob("*.json")) == sorted(CONFIGS)
+    assert sorted(p.stem for p in (REPO / "configs").glob("*.json")) == sorted([*CONFIGS, "rlbench_open_drawer"])
     cfgs = {name: parse(REPO / "configs" / f"{name}.json") for name in CONFIGS}
     for name, cfg in cfgs.items():
         assert isinstance(cfg.policy, PerAct3DConfig)
@@ -66,6 +66,16 @@ def test_table1_configs_parse_and_share_hyperparameters():
     assert all(c.policy.aug_color_prob == 0.5 for c in cfgs.values())  # and so were colour augmentation and cycled demos
     assert all(c.policy.aug_finger_m == 0.01 for c in cfgs.values())  # and finger augmentation (finger_width.md)
     assert all(c.policy.translation_window_cm == 6.0 for c in cfgs.values())  # and translation_window.md's window
+
+
+def test_rlbench_config_is_the_masked_row_on_the_imported_dataset():
+    """No camera, bound or unit in it: the policy takes them from the imported dataset."""
+    rlbench, masked = parse(REPO / "configs" / "rlbench_open_drawer.json"), parse(REPO / "configs" / "masked_reconstruction.json")
+    assert draccus.encode(rlbench.policy) == draccus.encode(masked.policy)
+    assert rlbench.policy.cameras is None and rlbench.policy.scene_bounds is None and rlbench.policy.depth_unit is None
+    assert rlbench.dataset.root == "data/rlbench_open_drawer" and rlbench.dataset.depth_output_unit == "mm"  # LeRobot's
+    assert {k: getattr(rlbench, k) for k in ("seed", "batch_size", "steps")} == \
+        {k: getattr(masked, k) for k in ("seed", "batch_size", "steps")}
 
 
 def test_configs_lr_schedule_spans_the_run_and_bad_fields_are_refused():

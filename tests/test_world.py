@@ -121,6 +121,7 @@ def test_expert_opens_and_keyframe_replay_opens(world, condition, drawer, seed):
     # replayed as the policy would act: through the codec (1 cm voxel centres, 5 deg bins of the grasp's
     # canonical mirror), the env reaching the nearer mirror
     cfg = PerAct3DConfig(device="cpu")
+    cfg.fill_defaults()
     codec = ActionCodec(cfg.scene_bounds, cfg.voxel_size, cfg.rotation_resolution_deg)
     t = codec.encode(torch.from_numpy(demo.keyframe_actions()).float())
     world.reset_episode(demo.episode)

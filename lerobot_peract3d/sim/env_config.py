@@ -56,7 +56,8 @@ def _features_map() -> dict[str, str]:
 class DepthChannelFirstStep(ObservationProcessorStep):
     """The env's depth maps (B, H, W, 1), as gym images are laid out, -> (B, 1, H, W), the dataset's layout: LeRobot's
     preprocess_observation makes `pixels` channel-first but passes other arrays through as they are. With this
-    step the policy reads one layout, from the dataset and the env alike."""
+    step the policy reads one layout, from the dataset and the env alike. It also declares the env's depth unit
+    (metres) in the batch, so a policy trained on depth read in millimetres reads the env's right."""
 
     def observation(self, observation: dict) -> dict:
         out = dict(observation)
@@ -70,6 +71,7 @@ class DepthChannelFirstStep(ObservationProcessorStep):
             if d.dim() != 4 or d.shape[-1] != 1:
                 raise ValueError(f"{key} from the env must be (B, H, W, 1) metres; got shape {tuple(d.shape)}")
             out[key] = d.permute(0, 3, 1, 2).contiguous()  # (B, 1, H, W)
+            out[schema.DEPTH_SCALE_KEY] = torch.ones(d.shape[0], 1)  # metres per unit
         return out
 
     def transform_features(self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]

@@ -1,0 +1,97 @@
+"""What a LeRobot dataset declares for peract3d beyond its feature keys: the workspace and the depth unit.
+
+Read from LeRobot's own metadata, never guessed from the data: the scene bounds from the action feature's info
+(schema.SCENE_BOUNDS_INFO), the depth unit from LeRobot's `depth_unit` feature info and its reader's conversion.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from lerobot_peract3d import schema
+
+UNIT_RATIO_TOLERANCE = 1e-3  # LeRobot rescales the stats by exactly 1000 or 1: anything else is not its doing
+
+
+class DatasetContractError(ValueError):
+    """A dataset that lacks, or contradicts, what peract3d must know about it; the message says how to fix it."""
+
+
+def dataset_scene_bounds(features: dict) -> list[float]:
+    """The workspace a dataset records in its action feature's info."""
+    from lerobot_peract3d.configuration_peract3d import check_scene_bounds
+
+    info = (features.get(schema.ACTION_KEY) or {}).get("info") or {}
+    bounds = info.get(schema.SCENE_BOUNDS_INFO)
+    if bounds is None and _recorder_schema_version(features) in (1, 2):
+        return list(schema.WORKSPACE_BOUNDS)  # the recorder's fixed workspace, before datasets recorded it
+    if bounds is None:
+        raise DatasetContractError(
+            f"the dataset records no scene bounds (features[{schema.ACTION_KEY!r}]['info'][{schema.SCENE_BOUNDS_INFO!r}] "
+            f"in meta/info.json): add them there as [x_min, y_min, z_min, x_max, y_max, z_max] in world metres, or "
+            f"pass --policy.scene_bounds='[...]'")
+    try:
+        return check_scene_bounds(bounds, f"features[{schema.ACTION_KEY!r}]['info'][{schema.SCENE_BOUNDS_INFO!r}]")
+    except ValueError as e:
+        raise DatasetContractError(str(e)) from None
+
+
+def _recorder_schema_version(features: dict) -> int | None:
+    for cam in schema.rgbd_cameras(features):
+        marker = (features[schema.intrinsics_key(cam)].get("info") or {})
+        if marker.get("schema") == schema.SCHEMA_NAME:
+            return marker.get("schema_version")
+    return None
+
+
+def stored_depth_unit(features: dict, key: str) -> str:
+    """The unit a depth feature's frames are stored in, from LeRobot's `depth_unit` info."""
+    ft = features.get(key)
+    if ft is None:
+        raise DatasetContractError(f"the dataset has no depth feature {key!r}")
+    info = ft.get("info") or {}
+    if not info.get("is_depth_map"):
+        raise DatasetContractError(f"{key} is not marked as a depth map: set features[{key!r}]['info']"
+                                   f"['is_depth_map'] = true in meta/info.json")
+    unit = info.get("depth_unit")
+    if unit is None:
+        raise DatasetContractError(
+            f"{key} declares no depth unit: set features[{key!r}]['info']['depth_unit'] to \"m\" or \"mm\" in "
+            f"meta/info.json (LeRobot's writer records it for new datasets; float depth is metres, integer "
+            f"depth millimetres by LeRobot's convention)")
+    if unit not in schema.DEPTH_UNITS:
+        raise DatasetContractError(f"{key} declares depth_unit {unit!r}; expected one of {tuple(schema.DEPTH_UNITS)}")
+    return unit
+
+
+def reader_depth_unit(dataset_meta, key: str) -> str:
+    """The unit LeRobot's reader returns `key`'s frames in: the stored unit, converted to the reader's
+    `depth_output_unit`. LeRobot rescales the metadata's in-memory stats to that unit (rescale_depth_stats) and
+    leaves meta/stats.json in the stored one, so the ratio of the two is exactly the conversion it applies."""
+    stored = stored_depth_unit(dataset_meta.features, key)
+    stats = getattr(dataset_meta, "stats", None) or {}
+    disk_path = Path(dataset_meta.root) / "meta" / "stats.json"
+    disk = json.loads(disk_path.read_text()) if disk_path.is_file() else {}
+    if key not in stats or key not in disk:
+        raise DatasetContractError(
+            f"{key} has no depth statistics (meta/stats.json), so the unit LeRobot's reader returns it in cannot be "
+            f"known: pass --policy.depth_unit set to the reader's --dataset.depth_output_unit")
+    mem, raw = float(_first(stats[key]["max"])), float(_first(disk[key]["max"]))
+    if raw == 0:
+        raise DatasetContractError(f"{key}'s depth is zero everywhere (meta/stats.json max = 0): no depth to read")
+    ratio = mem / raw
+    for unit, metres in schema.DEPTH_UNITS.items():
+        if abs(ratio * metres / schema.DEPTH_UNITS[stored] - 1) < UNIT_RATIO_TOLERANCE:
+            return unit
+    raise DatasetContractError(f"{key}'s statistics in memory are {ratio:g}x those in meta/stats.json, which is no "
+                               f"unit conversion LeRobot makes: pass --policy.depth_unit")
+
+
+def _first(x) -> float:
+    while isinstance(x, (list, tuple)):
+        x = x[0]
+    try:
+        return float(x.reshape(-1)[0])  # numpy / torch
+    except AttributeError:
+        return float(x)
