@@ -18,7 +18,7 @@ from PIL import Image
 
 from conversion import rlbench
 from conversion.rlbench_format import (
-    PERACT_CAMERAS, PERACT_SCENE_BOUNDS, RLBenchFormatError, decode_depth, find_episodes, load_episode,
+    PERACT_CAMERAS, PERACT_SCENE_BOUNDS, decode_depth, find_episodes, load_episode,
     opencv_calibration,
 )
 from conversion.safe_pickle import RefusedGlobalError, load_restricted
