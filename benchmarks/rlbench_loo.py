@@ -35,6 +35,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--src", type=Path, default=Path("../shared/data/rlbench/open_drawer/all_variations/episodes"))
     ap.add_argument("--rows", nargs="+", choices=list(ROWS), default=list(ROWS))
     ap.add_argument("--folds", type=int, nargs="+", default=None, help="held-out episode numbers (default: all)")
+    ap.add_argument("--train-demos", type=int, default=None,
+                    help="train on this many of the other demos (default all): fold k takes episodes k+1, k+2, ... "
+                         "(mod the count), for the curve over training demos")
     ap.add_argument("--steps", type=int, default=600)
     ap.add_argument("--batch-size", type=int, default=8)
     ap.add_argument("--seed", type=int, default=1000)
@@ -118,19 +121,24 @@ def main(argv=None) -> int:
     folds = args.folds if args.folds is not None else episodes
     args.out.mkdir(parents=True, exist_ok=True)
     data = {}
+    train_of = {}
     for fold in folds:
-        rest = [e for e in episodes if e != fold]
-        data[fold] = (import_fold(args.src, args.out, rest, f"rlbench_train_without_{fold}"),
+        pos = episodes.index(fold)
+        rest = [episodes[(pos + i) % len(episodes)] for i in range(1, len(episodes))][: args.train_demos]
+        name = f"rlbench_train_{'_'.join(map(str, sorted(rest)))}"
+        train_of[fold] = sorted(rest)
+        data[fold] = (import_fold(args.src, args.out, sorted(rest), name),
                       import_fold(args.src, args.out, [fold], f"rlbench_episode_{fold}"))
     slots = threading.Semaphore(args.jobs)
     jobs = [(fold, row) for fold in folds for row in args.rows]
+    run_name = {j: f"{j[1]}_on_{'_'.join(map(str, train_of[j[0]]))}" for j in jobs}
     with ThreadPoolExecutor(max_workers=len(jobs)) as pool:
-        trained = dict(zip(jobs, pool.map(lambda j: train(data[j[0]][0], j[1], args.out / "runs" / f"{j[1]}_without_{j[0]}",
+        trained = dict(zip(jobs, pool.map(lambda j: train(data[j[0]][0], j[1], args.out / "runs" / run_name[j],
                                                           args, slots), jobs)))
     results = []
     for fold, row in jobs:
         ckpt, seconds = trained[(fold, row)]
-        results.append({"row": row, "fold": fold, "train_episodes": [e for e in episodes if e != fold],
+        results.append({"row": row, "fold": fold, "train_episodes": train_of[fold],
                         "steps": args.steps, "train_seconds": round(seconds, 1),
                         "keyframes": score_fold(ckpt, *data[fold])})
         (args.out / "rlbench_loo.json").write_text(json.dumps(results, indent=2))
