@@ -76,6 +76,36 @@ def test_policy_fuses_the_rigs_cameras_at_their_own_sizes(rig_dataset):
         policy.select_action(bad)
 
 
+def test_undeclared_unit_or_bounds_is_refused_with_the_fix(rig_dataset, tmp_path):
+    """A depth feature without `depth_unit`, or an action without `scene_bounds`: an error that names the key
+    and says how to declare it, never a guess."""
+    import shutil
+
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.policies.factory import make_policy
+
+    from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
+    from lerobot_peract3d.dataset_contract import DatasetContractError
+
+    for drop, message in ((("features", schema.depth_key("hand"), "info", "depth_unit"),
+                           r"observation.images.hand_depth declares no depth unit: set features\['observation.images."
+                           r"hand_depth'\]\['info'\]\['depth_unit'\]"),
+                          (("features", schema.ACTION_KEY, "info", schema.SCENE_BOUNDS_INFO),
+                           r"the dataset records no scene bounds.*--policy.scene_bounds")):
+        root = tmp_path / drop[1]
+        shutil.copytree(rig_dataset, root)
+        info = json.loads((root / "meta" / "info.json").read_text())
+        del info[drop[0]][drop[1]][drop[2]][drop[3]]
+        (root / "meta" / "info.json").write_text(json.dumps(info))
+        ds = LeRobotDataset("local/two_cameras", root=root, depth_output_unit="m")
+        with pytest.raises(DatasetContractError, match=message):
+            make_policy(PerAct3DConfig(**TINY_POLICY), ds_meta=ds.meta)
+    # bounds given on the command line stand in for the dataset's
+    cfg = PerAct3DConfig(**TINY_POLICY, scene_bounds=list(BOUNDS))
+    make_policy(cfg, ds_meta=LeRobotDataset("local/two_cameras", root=root, depth_output_unit="m").meta)
+    assert cfg.scene_bounds == list(BOUNDS)
+
+
 @pytest.mark.slow
 def test_stock_lerobot_train_trains_on_the_rig(rig_dataset, tmp_path):
     """`lerobot-train --policy.type=peract3d --dataset.root=...`, nothing else about cameras, bounds or units:

@@ -26,7 +26,8 @@ from lerobot_peract3d import schema
 from lerobot_peract3d.geometry import depth_to_world_points
 from rlbench_episode import CAMERAS, FAR, NEAR, NUM_FRAMES, pack_depth, write_episode
 
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "rlbench" / "open_drawer" / "all_variations" / "episodes"
+SHARED = Path(os.environ.get("PERACT3D_RLBENCH_DEMOS", Path(__file__).resolve().parents[2] / "shared" / "data" / "rlbench"
+                             / "open_drawer" / "all_variations" / "episodes"))
 shared_rlbench = pytest.mark.skipif(not SHARED.is_dir(), reason=f"needs PerAct's RLBench demos in {SHARED} "
                                     "(../shared/data/rlbench, not part of the project)")
 # ../shared/data/rlbench/README.md: episode -> (variation, instruction, frames, PerAct's keyframes)
