@@ -26,7 +26,7 @@ from conversion.reader import (
     write_dataset_metadata,
 )
 from conversion.staging import (
-    LockedError, commit_staged, recover, root_lock, scratch_datasets_cache, stage_episode, staging_dir,
+    LockedError, TargetError, commit_staged, recover, resolve_target, root_lock, scratch_datasets_cache, stage_episode,
 )
 from lerobot_peract3d import schema
 from lerobot_peract3d.keyframes import next_keyframe_index, replay_frames
@@ -36,7 +36,7 @@ FRAME_MODES = ("all", "keyframes", "keyframes-en-route")
 KEYFRAME_MODES = FRAME_MODES[1:]  # the modes that keep every --every-th frame
 
 
-class RecordError(ValueError):
+class RecordError(TargetError):
     """Bad arguments or an incompatible dataset: the message says which."""
 
 
@@ -65,13 +65,6 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def check_args(args: argparse.Namespace) -> None:
-    from huggingface_hub.utils import HFValidationError, validate_repo_id
-
-    try:
-        validate_repo_id(args.repo_id)
-    except HFValidationError as e:
-        raise RecordError(f"--repo-id {args.repo_id!r} is not a Hub-style repo id (namespace/name of letters, digits, "
-                          f"'-', '_', '.'): {e}") from None
     if args.condition not in schema.CONDITIONS:
         raise RecordError(f"--condition {args.condition!r} is unknown; expected one of {schema.CONDITIONS}")
     try:
@@ -84,22 +77,7 @@ def check_args(args: argparse.Namespace) -> None:
         raise RecordError(f"--seed must be in [0, {schema.EVAL_SEED_OFFSET}): seeds from {schema.EVAL_SEED_OFFSET} on are evaluation's")
     if args.every < 1:
         raise RecordError(f"--every must be at least 1, got {args.every}")
-    if args.root is None:
-        from lerobot.utils.constants import HF_LEROBOT_HOME
-
-        args.root = HF_LEROBOT_HOME / args.repo_id
-    root: Path = args.root
-    if root.exists() and not root.is_dir():
-        raise RecordError(f"--root {root} is a file, not a dataset folder")
-    if args.resume:
-        if not (root / "meta" / "info.json").is_file() and not staging_dir(root).is_dir():
-            raise RecordError(f"--resume: no LeRobot dataset at {root} (meta/info.json is missing)")
-    elif root.exists():
-        raise RecordError(f"--root {root} already exists; pass --resume to append to it (nothing was overwritten)")
-    elif staging_dir(root).is_dir():
-        raise RecordError(f"an interrupted run left finished episodes in {staging_dir(root)}: pass --resume to keep "
-                          f"them, or delete that folder to start over")
-    check_writable(_existing_parent(root.parent))
+    args.root = resolve_target(args.repo_id, args.root, args.resume)
 
 
 def _check_resumable(args: argparse.Namespace) -> None:
@@ -124,24 +102,6 @@ def _check_resumable(args: argparse.Namespace) -> None:
     if kept != (args.frames, args.every if args.frames in KEYFRAME_MODES else None):
         raise RecordError(f"--resume: {root} keeps frames {kept}; pass --frames {kept[0]}"
                           + (f" --every {kept[1]}" if kept[1] else ""))
-
-
-def _existing_parent(path: Path) -> Path:
-    path = path.absolute()
-    while not path.exists():
-        path = path.parent
-    return path
-
-
-def check_writable(folder: Path) -> None:
-    """Fail before simulating, not after: a read-only --root would otherwise cost a whole episode first."""
-    import tempfile
-
-    try:
-        with tempfile.TemporaryFile(dir=folder):
-            pass
-    except OSError as e:
-        raise RecordError(f"cannot write in {folder} ({e.strerror}): choose another --root") from None
 
 
 def kept_frames(demo, frames: str, every: int) -> list[int]:
@@ -300,7 +260,7 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     try:
         record(args)
-    except RecordError as e:
+    except TargetError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

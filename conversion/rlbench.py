@@ -26,13 +26,14 @@ from conversion.reader import (
     SCHEMA_VERSION, SchemaError, check_schema, dataset_cameras, dataset_metadata, dataset_problems,
     write_dataset_metadata,
 )
-from conversion.record import FRAME_MODES, KEYFRAME_MODES, check_writable, push, sigint_deferred
+from conversion.record import FRAME_MODES, KEYFRAME_MODES, push, sigint_deferred
 from conversion.rlbench_format import (
     CAMERAS, FPS, PERACT_CAMERAS, PERACT_SCENE_BOUNDS, RLBenchEpisode, RLBenchFormatError, find_episodes,
     load_episode,
 )
-from conversion.staging import LockedError, commit_staged, recover, root_lock, scratch_datasets_cache, stage_episode, \
-    staging_dir
+from conversion.staging import (
+    LockedError, TargetError, commit_staged, recover, resolve_target, root_lock, scratch_datasets_cache, stage_episode,
+)
 from lerobot_peract3d import schema
 from lerobot_peract3d.action_codec import normalize_quaternion
 from lerobot_peract3d.keyframes import find_keyframes, next_keyframe_index, peract_time, replay_frames
@@ -40,7 +41,7 @@ from lerobot_peract3d.keyframes import find_keyframes, next_keyframe_index, pera
 IMPORT_FRAME_MODES = FRAME_MODES[:2]  # all | keyframes ("en route" needs the recorder's arrival test)
 
 
-class RLBenchImportError(ValueError):
+class RLBenchImportError(TargetError):
     """Bad arguments or an incompatible target dataset: the message says which."""
 
 
@@ -70,14 +71,8 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def check_args(args: argparse.Namespace) -> None:
-    from huggingface_hub.utils import HFValidationError, validate_repo_id
-
     from lerobot_peract3d.configuration_peract3d import check_scene_bounds
 
-    try:
-        validate_repo_id(args.repo_id)
-    except HFValidationError as e:
-        raise RLBenchImportError(f"--repo-id {args.repo_id!r} is not a Hub-style repo id: {e}") from None
     unknown = [c for c in args.cameras if c not in CAMERAS]
     if unknown or len(set(args.cameras)) != len(args.cameras):
         raise RLBenchImportError(f"--cameras {args.cameras}: each must be one of {CAMERAS}, once")
@@ -87,25 +82,7 @@ def check_args(args: argparse.Namespace) -> None:
         check_scene_bounds(args.scene_bounds, "--scene-bounds")
     except ValueError as e:
         raise RLBenchImportError(str(e)) from None
-    if args.root is None:
-        from lerobot.utils.constants import HF_LEROBOT_HOME
-
-        args.root = HF_LEROBOT_HOME / args.repo_id
-    root: Path = args.root
-    if root.exists() and not root.is_dir():
-        raise RLBenchImportError(f"--root {root} is a file, not a dataset folder")
-    if args.resume:
-        if not (root / "meta" / "info.json").is_file() and not staging_dir(root).is_dir():
-            raise RLBenchImportError(f"--resume: no LeRobot dataset at {root} (meta/info.json is missing)")
-    elif root.exists():
-        raise RLBenchImportError(f"--root {root} already exists; pass --resume to add to it (nothing was overwritten)")
-    elif staging_dir(root).is_dir():
-        raise RLBenchImportError(f"an interrupted run left finished episodes in {staging_dir(root)}: pass --resume to keep "
-                           f"them, or delete that folder to start over")
-    parent = root.absolute().parent
-    while not parent.exists():
-        parent = parent.parent
-    check_writable(parent)
+    args.root = resolve_target(args.repo_id, args.root, args.resume)
 
 
 def _imported_episodes(root: Path) -> set[tuple[int, int]]:
@@ -288,7 +265,7 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     try:
         import_episodes(args)
-    except (RLBenchImportError, RLBenchFormatError) as e:
+    except (TargetError, RLBenchFormatError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -43,6 +43,57 @@ def scratch_datasets_cache():
             datasets.config.HF_DATASETS_CACHE = previous
 
 
+class TargetError(ValueError):
+    """A --repo-id / --root that cannot be written as asked: the message says why and what to do."""
+
+
+def resolve_target(repo_id: str, root: Path | None, resume: bool) -> Path:
+    """The dataset folder a writer will fill, checked before any work: a Hub-style repo id, a root that is new
+    (or, with `resume`, a dataset or its staged episodes), no interrupted run left behind, a writable parent.
+    Without `root`: $HF_LEROBOT_HOME/<repo_id>."""
+    from huggingface_hub.utils import HFValidationError, validate_repo_id
+
+    try:
+        validate_repo_id(repo_id)
+    except HFValidationError as e:
+        raise TargetError(f"--repo-id {repo_id!r} is not a Hub-style repo id (namespace/name of letters, digits, "
+                          f"'-', '_', '.'): {e}") from None
+    if root is None:
+        from lerobot.utils.constants import HF_LEROBOT_HOME
+
+        root = HF_LEROBOT_HOME / repo_id
+    root = Path(root)
+    if root.exists() and not root.is_dir():
+        raise TargetError(f"--root {root} is a file, not a dataset folder")
+    if resume:
+        if not (root / "meta" / "info.json").is_file() and not staging_dir(root).is_dir():
+            raise TargetError(f"--resume: no LeRobot dataset at {root} (meta/info.json is missing)")
+    elif root.exists():
+        raise TargetError(f"--root {root} already exists; pass --resume to append to it (nothing was overwritten)")
+    elif staging_dir(root).is_dir():
+        raise TargetError(f"an interrupted run left finished episodes in {staging_dir(root)}: pass --resume to keep "
+                          f"them, or delete that folder to start over")
+    _check_writable(_existing_parent(root.absolute().parent))
+    return root
+
+
+def _existing_parent(path: Path) -> Path:
+    while not path.exists():
+        path = path.parent
+    return path
+
+
+def _check_writable(folder: Path) -> None:
+    """Fail before any work, not after: a read-only --root would otherwise cost a whole episode first."""
+    import tempfile
+
+    try:
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as e:
+        raise TargetError(f"cannot write in {folder} ({e.strerror}): choose another --root") from None
+
+
 class LockedError(RuntimeError):
     """Another writer holds the dataset's lock."""
 
