@@ -26,3 +26,9 @@ import json, sys
 info = json.load(open(sys.argv[1]))
 print("pc_success:", info.get("overall", info).get("pc_success"))
 PY
+echo "That figure is a smoke test: $STEPS training steps on $EPISODES demos check that recording, training and"
+echo "evaluation run end to end; so few steps do not open a drawer (expect 0). One Table I cell needs the full recipe:"
+echo "  python -m conversion.record --repo-id local/open_drawer --root data/open_drawer_cycle_keyframes --episodes 10 --drawer cycle --seed 0 --frames keyframes --every 10"
+echo "  lerobot-train --config_path=configs/masked_reconstruction.json   # 2500 steps, about 45 min on one core"
+echo "  lerobot-eval --policy.path=outputs/train/masked_reconstruction/checkpoints/last/pretrained_model --env.type=robosuite_drawer --env.task=open_drawer --eval.n_episodes=25 --eval.batch_size=1 --policy.device=cpu"
+echo "or the whole table: python -m benchmarks.table1 --budget 1 (about 2 h on 2 cores). See README.md, Results."
