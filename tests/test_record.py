@@ -45,7 +45,7 @@ def test_read_back_matches_live_simulation(recorded, world):
 
     ds = LeRobotDataset(REPO, root=recorded, depth_output_unit="m")
     assert ds.meta.total_episodes == len(RECORDED_SEEDS) and ds.num_frames > 200
-    meta = json.loads((recorded / record.METADATA_FILE).read_text())
+    meta = json.loads((recorded / schema.METADATA_FILE).read_text())
     assert meta["workspace_bounds"] == list(schema.WORKSPACE_BOUNDS)
     item = ds[0]
     assert item["task"].startswith("open the ")
@@ -99,7 +99,7 @@ def test_keyframe_frames_keep_peract_replay(tmp_path, capsys):
     root = tmp_path / "kf"
     assert record.main(_args(root, "--episodes", "1", "--seed", str(RECORDED_SEEDS[0]), "--frames", "keyframes",
                              "--every", "15")) == 0
-    meta = json.loads((root / record.METADATA_FILE).read_text())
+    meta = json.loads((root / schema.METADATA_FILE).read_text())
     assert (meta["frames"], meta["every"]) == ("keyframes", 15)
     check_actions_point_at_the_next_keyframe(root, stride=1)
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -382,7 +382,7 @@ def test_lerobot_edit_dataset_output_still_opens_and_trains(recorded, tmp_path):
                  f"--operation.repo_ids=['local/cut', '{REPO}']", f"--operation.roots=['{cut}', '{recorded}']"]):
         r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
         assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
-    assert not (merged / record.METADATA_FILE).exists()  # LeRobot's tools drop our file: the info carries it
+    assert not (merged / schema.METADATA_FILE).exists()  # LeRobot's tools drop our file: the info carries it
     info = json.loads((merged / "meta" / "info.json").read_text())["features"]
     assert "camera-to-world" in info[schema.extrinsics_key("front")]["info"]["convention"]
     assert open_dataset("local/cut", cut).meta.total_episodes == 1

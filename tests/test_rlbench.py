@@ -18,7 +18,7 @@ from PIL import Image
 
 from conversion import rlbench
 from conversion.rlbench_format import (
-    PERACT_CAMERAS, PERACT_SCENE_BOUNDS, decode_depth, find_episodes, load_episode,
+    PERACT_CAMERAS, PERACT_SCENE_BOUNDS, RLBenchFormatError, decode_depth, find_episodes, load_episode,
     opencv_calibration,
 )
 from conversion.safe_pickle import RefusedGlobalError, load_restricted
@@ -165,6 +165,27 @@ def test_keyframes_mode_keeps_peracts_replay_and_resume_adds_only_new_episodes(e
     assert ds.num_episodes == 2 and ds.num_frames == 12
     assert run_import(episodes, root, "--frames", "keyframes", "--every", "4", "--resume") == 0  # nothing new
     assert open_dataset("local/rlbench_test", root).num_episodes == 2
+
+
+def test_rlbench_variation_layout_is_read_with_its_variations(tmp_path):
+    """RLBench's own layout, <task>/variationK/episodes/episodeN: the same episode number in two variations is two
+    episodes, and a variation_number.pkl that disagrees with its folder is refused."""
+    from conversion.reader import open_dataset
+
+    task = tmp_path / "open_drawer"
+    write_episode(task / "variation0" / "episodes" / "episode0", variation=0)
+    write_episode(task / "variation2" / "episodes" / "episode0", variation=2, box=(0.25, 0.0, 0.9))
+    sources = find_episodes(task)
+    assert [(s.variation_folder, s.index) for s in sources] == [(0, 0), (2, 0)]
+    root = tmp_path / "ds"
+    assert run_import(task, root, "--frames", "keyframes", "--every", "5") == 0
+    ds = open_dataset("local/rlbench_test", root)
+    labels = {(int(ds[i][schema.EPISODE_VARIATION_KEY]), int(ds[i][schema.EPISODE_SOURCE_INDEX_KEY])) for i in range(len(ds))}
+    assert labels == {(0, 0), (2, 0)} and {ds[i]["task"] for i in range(len(ds))} == {
+        "open the drawer number 0", "open the drawer number 2"}
+    (task / "variation2" / "episodes" / "episode0" / "variation_number.pkl").write_bytes(pickle.dumps(1))
+    with pytest.raises(RLBenchFormatError, match="variation2/episode0: variation_number.pkl says 1, its folder says 2"):
+        load_episode(find_episodes(task)[1], list(CAMERAS))
 
 
 def _break(src: Path, how: str) -> str:
