@@ -73,15 +73,18 @@ def train(data: Path, row: str, run_dir: Path, args: argparse.Namespace, slots: 
 
 
 def score_fold(ckpt: Path, train_root: Path, test_root: Path) -> list[dict]:
-    """Per held-out keyframe: errors of select_action against the next keyframe."""
+    """Per held-out keyframe: errors of select_action against the next keyframe. The demos are read in the depth
+    unit the policy was trained on (what LeRobot's reader gave lerobot-train), as its config records."""
     import torch
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from benchmarks.generalization import keyframe_rows, load_policy, score
-    from conversion.reader import open_dataset
 
     torch.set_num_threads(1)
     policy = load_policy(ckpt)
-    train_ds, test_ds = open_dataset("local/train", train_root), open_dataset("local/test", test_root)
+    unit = policy.config.depth_unit
+    train_ds = LeRobotDataset("local/train", root=train_root, depth_output_unit=unit)
+    test_ds = LeRobotDataset("local/test", root=test_root, depth_output_unit=unit)
     targets: dict[int, list] = {}
     for i, k in keyframe_rows(train_ds):
         targets.setdefault(k, []).append(train_ds[i]["action"][:3].numpy())

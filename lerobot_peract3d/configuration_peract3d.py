@@ -293,9 +293,9 @@ class PerAct3DConfig(PreTrainedConfig):
                              f"record them in one unit")
         unit = units.pop()
         if self.depth_unit is not None and self.depth_unit != unit:
-            raise ValueError(f"depth_unit={self.depth_unit!r}, but LeRobot's reader returns this dataset's depth in "
-                             f"{unit!r}: drop --policy.depth_unit, or read with --dataset.depth_output_unit="
-                             f"{self.depth_unit}")
+            raise ValueError(f"depth_unit={self.depth_unit!r} (from --policy.depth_unit or a checkpoint's config), "
+                             f"but LeRobot's reader returns this dataset's depth in {unit!r}: drop --policy.depth_unit, "
+                             f"or read with --dataset.depth_output_unit={self.depth_unit}")
         self.depth_unit = unit
 
     def fill_defaults(self) -> None:

@@ -25,6 +25,11 @@ from lerobot_peract3d.geometry import as_matrices, check_calibration, depth_to_w
 
 FINGER_SCALE = 25.0  # robosuite Panda finger qpos spans ~[0, 0.04] m: scaled to ~[0, 1]
 PROPRIO_GRIPPER_OPEN, PROPRIO_FINGERS = 0, slice(1, 3)  # PointObservation.proprio's layout (then time)
+# A sample whose median valid depth, all cameras together, is nearer than this is depth in another unit than
+# declared (metres read as millimetres put every point within millimetres of its camera, and a camera inside
+# the workspace then passes the in-workspace check): refused, never rescaled
+MIN_MEDIAN_DEPTH_M = 0.02
+DEPTH_CHECK_STRIDE = 8  # the check reads every 8th pixel per axis
 
 
 @dataclass
@@ -75,6 +80,7 @@ def batch_to_points(batch: dict, cfg: PerAct3DConfig, device: torch.device | str
     if len(set(sizes.values())) != 1:
         raise ValueError(f"the cameras hold different batch sizes: {sizes}")
     b = rgbs[cameras[0]].shape[0]
+    _check_depth_scale(depths, cfg, batch, b)
     points, valid, colors = [], [], []
     for group in _cameras_by_size(cameras, rgbs):  # cameras of one H x W, back-projected together
         c, (h, w) = len(group), rgbs[group[0]].shape[-2:]
@@ -145,6 +151,21 @@ def _image(x: Tensor, channels: int, key: str) -> Tensor:
                 "does: RobosuiteDrawerEnv().get_env_processors())")
     raise ValueError(f"{key} must be (B, {channels}, H, W), or ({channels}, H, W) for one frame; got shape "
                      f"{tuple(x.shape)}{hint}")
+
+
+def _check_depth_scale(depths: dict[str, Tensor], cfg: PerAct3DConfig, batch: dict, b: int) -> None:
+    step = DEPTH_CHECK_STRIDE
+    sample = torch.cat([d[..., ::step, ::step].reshape(b, -1) for d in depths.values()], 1)  # (B, n) metres
+    sample = sample.masked_fill(~valid_depth_mask(sample, cfg.max_depth_m), float("nan"))
+    median = sample.nanmedian(1).values  # (B,) NaN where a sample has no valid depth (refused below)
+    near = (median < MIN_MEDIAN_DEPTH_M).nonzero().flatten()
+    if near.numel():
+        i = int(near[0])
+        unit = (f"the batch's {schema.DEPTH_SCALE_KEY}" if schema.DEPTH_SCALE_KEY in batch
+                else f"depth_unit={cfg.depth_unit!r}")
+        raise ValueError(f"sample {i}'s median depth over all cameras is {float(median[i]) * 1000:.2f} mm with "
+                         f"{unit}: the depth maps are in another unit than declared (metres read as millimetres?). "
+                         f"Read the dataset as the policy was trained (its config's depth_unit), or declare the unit")
 
 
 def _cameras_by_size(cameras: list[str], rgbs: dict[str, Tensor]) -> list[list[str]]:

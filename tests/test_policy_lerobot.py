@@ -182,6 +182,10 @@ def test_errors_name_the_key(dataset):
         policy.select_action(mm)
     mm[schema.DEPTH_SCALE_KEY] = torch.full((2, 1), 1e-3)  # declared by the batch, as the eval env does
     torch.testing.assert_close(policy.select_action(mm), policy.select_action(good))
+    m_as_mm = dict(good)  # metres declared as millimetres: every point within mm of its camera, refused
+    m_as_mm[schema.DEPTH_SCALE_KEY] = torch.full((2, 1), 1e-3)
+    with pytest.raises(ValueError, match="median depth over all cameras is 1.* mm with the batch's observation.depth_scale_m"):
+        policy.select_action(m_as_mm)
     sky = dict(good)  # a camera that sees only sky reads the far plane (530 m in our world): metres, not mm
     sky[schema.depth_key("wrist")] = torch.full_like(good[schema.depth_key("wrist")], 460.0)
     assert torch.isfinite(policy.select_action(sky)).all()
@@ -229,7 +233,7 @@ def test_depth_unit_and_bounds_come_from_the_dataset(dataset):
     batch_m, batch_mm = pre(first_batch(dataset, 2)), pre(first_batch(in_mm, 2))
     assert batch_mm[schema.depth_key("front")].max() > 100  # millimetres reach the policy
     torch.testing.assert_close(policy_mm.select_action(batch_mm), policy_m.select_action(batch_m))
-    with pytest.raises(ValueError, match="depth_unit='m', but LeRobot's reader returns this dataset's depth in 'mm'"):
+    with pytest.raises(ValueError, match=r"depth_unit='m' \(from --policy.depth_unit or a checkpoint's config\), but LeRobot's reader returns this dataset's depth in 'mm'"):
         build(in_mm, depth_unit="m")
 
 
