@@ -248,12 +248,14 @@ def _record(args: argparse.Namespace) -> dict:
 
 def push(repo_id: str, root: Path, private: bool = False) -> None:
     """Push with LeRobot's own push_to_hub (needs network and a token), with our tags, schema and citation on
-    its dataset card."""
+    its dataset card, as the dataset's own metadata describes it (recorded or imported)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    from conversion.reader import dataset_cameras
     from lerobot_peract3d.cards import dataset_card_kwargs
 
-    LeRobotDataset(repo_id, root=root).push_to_hub(private=private, **dataset_card_kwargs())
+    meta = {**dataset_metadata(root), "image_sizes": dataset_cameras(root)}
+    LeRobotDataset(repo_id, root=root).push_to_hub(private=private, **dataset_card_kwargs(meta))
 
 
 def main(argv=None) -> int:

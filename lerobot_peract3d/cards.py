@@ -16,7 +16,8 @@ CITATION_BIBTEX = """@misc{ssl3d_robotics,
   booktitle = {Conference on Robot Learning (CoRL)},
   year = {2022}
 }"""
-DATASET_TAGS = ["peract3d", "rgbd", "depth", "robosuite", "keyframes", "open-drawer"]
+DATASET_TAGS = ["peract3d", "rgbd", "depth", "keyframes"]
+SOURCE_TAGS = {schema.SOURCE_ROBOSUITE: ["robosuite", "open-drawer"], schema.SOURCE_RLBENCH: ["rlbench"]}
 
 # The paper's Table I (success %, open drawer in RLBench), one row per reconstruction mode, columns in
 # schema.CONDITIONS order
@@ -27,29 +28,41 @@ PAPER_TABLE_I = {
 }
 
 
-def dataset_description() -> str:
-    """The schema, as the dataset card's description."""
-    cams = ", ".join(schema.CAMERAS)
+def dataset_description(meta: dict | None = None) -> str:
+    """The schema, as the dataset card's description. `meta`: the dataset's facts (conversion.reader's
+    dataset_metadata plus "image_sizes", camera -> (H, W)); default the recorder's."""
+    meta = meta or {}
+    source = meta.get("source", schema.SOURCE_ROBOSUITE)
+    sizes = meta.get("image_sizes") or schema.default_cameras()
+    bounds = meta.get("workspace_bounds", list(schema.WORKSPACE_BOUNDS))
+    if source == schema.SOURCE_RLBENCH:
+        origin = ("RLBench demos as PerAct stores them, imported by peract3d's `conversion.rlbench` (depth decoded "
+                  "from RLBench's 24-bit PNGs, PyRep's calibration converted to OpenCV's, PerAct's keyframes).")
+        labels = schema.RLBENCH_LABEL_KEYS
+    else:
+        origin = (f"Scripted drawer-opening demos recorded in robosuite by peract3d's `conversion.record`: a Panda "
+                  f"and a three-drawer cabinet, the paper's visual variations ({', '.join(schema.CONDITIONS)}).")
+        labels = (schema.CONTROLLER_KEY, *schema.EPISODE_LABEL_KEYS)
+    cams = ", ".join(f"{cam} {h}x{w}" for cam, (h, w) in sizes.items())
     return (
-        f"Scripted drawer-opening demos recorded in robosuite by peract3d's `conversion.record`: a Panda and a "
-        f"three-drawer cabinet, the paper's visual variations ({', '.join(schema.CONDITIONS)}).\n\n"
+        f"{origin}\n\n"
         f"- cameras {cams}: `observation.images.<cam>` RGB and `observation.images.<cam>_depth` metric depth "
-        f"(float32 metres, `is_depth_map`), {schema.IMAGE_HEIGHT}x{schema.IMAGE_WIDTH};\n"
+        f"(float32 metres, `is_depth_map`, `depth_unit` m);\n"
         f"- `observation.<cam>_intrinsics` (row-major 3x3 pinhole K, pixel (u, v) = (column, row)) and "
         f"`observation.<cam>_extrinsics` (camera-to-world, OpenCV axes, row-major 4x4, metres);\n"
         f"- `{schema.STATE_KEY}`: {', '.join(schema.STATE_NAMES)};\n"
         f"- `{schema.ACTION_KEY}`: the next keyframe, {', '.join(schema.ACTION_NAMES)} (world frame);\n"
-        f"- `{schema.IS_KEYFRAME_KEY}`, `{schema.NEXT_KEYFRAME_KEY}`, `{schema.CONTROLLER_KEY}`, and the episode "
-        f"labels {', '.join(schema.EPISODE_LABEL_KEYS)}.\n\n"
-        f"Workspace (PerAct's 1 m cube): {schema.WORKSPACE_BOUNDS}. Read with depth in metres: "
-        f"`LeRobotDataset(repo_id, depth_output_unit=\"m\")` or peract3d's `conversion.reader.open_dataset`."
+        f"- `{schema.IS_KEYFRAME_KEY}`, `{schema.NEXT_KEYFRAME_KEY}`, and {', '.join(labels)}.\n\n"
+        f"Workspace (the action feature's `info.scene_bounds`): {tuple(bounds)}. peract3d's policy reads cameras, "
+        f"bounds and the depth unit from the dataset: `lerobot-train --policy.type=peract3d --dataset.repo_id=...`."
     )
 
 
-def dataset_card_kwargs() -> dict:
+def dataset_card_kwargs(meta: dict | None = None) -> dict:
     """Keyword arguments for LeRobotDataset.push_to_hub: tags and the card template's fields."""
-    return {"tags": DATASET_TAGS, "dataset_description": dataset_description(), "paper": PAPER_TITLE,
-            "citation_bibtex": CITATION_BIBTEX}
+    source = (meta or {}).get("source", schema.SOURCE_ROBOSUITE)
+    return {"tags": DATASET_TAGS + SOURCE_TAGS[source], "dataset_description": dataset_description(meta),
+            "paper": PAPER_TITLE, "citation_bibtex": CITATION_BIBTEX}
 
 
 def model_card_section(config, repo_id: str | None) -> str:

@@ -239,6 +239,23 @@ def test_bad_input_names_episode_frame_and_file_and_writes_nothing(episodes, tmp
     assert not root.exists() and not staging_dir(root).exists()
 
 
+def test_push_to_hub_is_lerobots_push_with_an_rlbench_card(episodes, tmp_path, monkeypatch):
+    """--push-to-hub: one call of LeRobot's own push_to_hub (no network here), its card describing the import."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.datasets.utils import create_lerobot_dataset_card
+
+    calls = []
+    monkeypatch.setattr(LeRobotDataset, "push_to_hub", lambda self, **kw: calls.append((self.repo_id, kw)))
+    root = tmp_path / "ds"
+    assert run_import(episodes, root, "--frames", "keyframes", "--push-to-hub") == 0
+    (repo_id, kw), = calls
+    assert repo_id == "local/rlbench_test" and "rlbench" in kw["tags"] and "robosuite" not in kw["tags"]
+    card = str(create_lerobot_dataset_card(dataset_info=LeRobotDataset(repo_id, root=root).meta.info, **kw))
+    for text in ("RLBench demos as PerAct stores them", "cameras front 32x32, wrist 24x40", "episode.variation",
+                 str(tuple(PERACT_SCENE_BOUNDS)), "Perceiver-Actor"):
+        assert text in card, text
+
+
 def test_a_camera_the_episode_lacks_is_named(episodes, tmp_path, capsys):
     assert rlbench.main(["--src", str(episodes), "--repo-id", "local/x", "--root", str(tmp_path / "ds"),
                          "--cameras", "front", "overhead"]) == 2
