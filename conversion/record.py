@@ -59,9 +59,14 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--every", type=int, default=10,
                     help="with --frames keyframes(-en-route): also keep every N-th frame (PerAct's demo augmentation)")
     ap.add_argument("--video", action="store_true", help="store RGB as video (depth stays lossless float32 images)")
+    add_push_args(ap)
+    return ap.parse_args(argv)
+
+
+def add_push_args(ap: argparse.ArgumentParser) -> None:
+    """--push-to-hub and --private, as the recorder and the importers take them (see `push`)."""
     ap.add_argument("--push-to-hub", action="store_true", help="push with LeRobot's push_to_hub when done")
     ap.add_argument("--private", action="store_true", help="with --push-to-hub: make the Hub repo private")
-    return ap.parse_args(argv)
 
 
 def check_args(args: argparse.Namespace) -> None:

@@ -26,7 +26,7 @@ from conversion.reader import (
     SCHEMA_VERSION, SchemaError, check_schema, dataset_cameras, dataset_metadata, dataset_problems,
     write_dataset_metadata,
 )
-from conversion.record import FRAME_MODES, KEYFRAME_MODES, push, sigint_deferred
+from conversion.record import FRAME_MODES, KEYFRAME_MODES, add_push_args, push, sigint_deferred
 from conversion.rlbench_format import (
     CAMERAS, FPS, PERACT_CAMERAS, PERACT_SCENE_BOUNDS, RLBenchEpisode, RLBenchFormatError, find_episodes,
     load_episode,
@@ -65,8 +65,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                     metavar=("X_MIN", "Y_MIN", "Z_MIN", "X_MAX", "Y_MAX", "Z_MAX"),
                     help="the workspace the dataset records for the policy, world metres (default PerAct's)")
     ap.add_argument("--resume", action="store_true", help="add the episodes --root does not hold yet")
-    ap.add_argument("--push-to-hub", action="store_true", help="push with LeRobot's push_to_hub when done")
-    ap.add_argument("--private", action="store_true", help="with --push-to-hub: make the Hub repo private")
+    add_push_args(ap)
     return ap.parse_args(argv)
 
 
