@@ -36,8 +36,7 @@ def dataset_metadata(root: Path) -> dict:
         meta.setdefault("source", schema.SOURCE_ROBOSUITE)  # datasets from before v3 are all the recorder's
         return meta
     features = json.loads((root / "meta" / "info.json").read_text()).get("features", {})
-    cameras = [k[len(schema.rgb_key("")):] for k in features if k.startswith(schema.rgb_key("")) and
-               schema.intrinsics_key(k[len(schema.rgb_key("")):]) in features]
+    cameras = schema.rgbd_cameras(features)
     marker = features.get(schema.intrinsics_key(cameras[0]), {}).get("info") or {} if cameras else {}
     if "schema" not in marker:
         raise SchemaError(f"{root} is not a peract3d dataset ({METADATA_FILE} is missing and its features carry "

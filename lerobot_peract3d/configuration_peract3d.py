@@ -287,11 +287,7 @@ class PerAct3DConfig(PreTrainedConfig):
 
         if self.scene_bounds is None:
             self.scene_bounds = dataset_scene_bounds(dataset_meta.features)
-        units = {reader_depth_unit(dataset_meta, schema.depth_key(cam)) for cam in self.resolved_cameras()}
-        if len(units) != 1:
-            raise ValueError(f"the cameras' depth maps reach the policy in different units {sorted(units)}; "
-                             f"record them in one unit")
-        unit = units.pop()
+        unit = reader_depth_unit(dataset_meta, [schema.depth_key(cam) for cam in self.resolved_cameras()])
         if self.depth_unit is not None and self.depth_unit != unit:
             raise ValueError(f"depth_unit={self.depth_unit!r} (from --policy.depth_unit or a checkpoint's config), "
                              f"but LeRobot's reader returns this dataset's depth in {unit!r}: drop --policy.depth_unit, "

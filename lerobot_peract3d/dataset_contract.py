@@ -65,33 +65,34 @@ def stored_depth_unit(features: dict, key: str) -> str:
     return unit
 
 
-def reader_depth_unit(dataset_meta, key: str) -> str:
-    """The unit LeRobot's reader returns `key`'s frames in: the stored unit, converted to the reader's
-    `depth_output_unit`. LeRobot rescales the metadata's in-memory stats to that unit (rescale_depth_stats) and
-    leaves meta/stats.json in the stored one, so the ratio of the two is exactly the conversion it applies."""
-    stored = stored_depth_unit(dataset_meta.features, key)
+def reader_depth_unit(dataset_meta, keys: list[str]) -> str:
+    """The one unit LeRobot's reader returns the depth features `keys` in: each stored unit, converted to the
+    reader's `depth_output_unit`. LeRobot rescales the metadata's in-memory stats to that unit
+    (rescale_depth_stats) and leaves meta/stats.json in the stored one, so their ratio is exactly the conversion."""
+    import numpy as np
+
     stats = getattr(dataset_meta, "stats", None) or {}
     disk_path = Path(dataset_meta.root) / "meta" / "stats.json"
     disk = json.loads(disk_path.read_text()) if disk_path.is_file() else {}
-    if key not in stats or key not in disk:
-        raise DatasetContractError(
-            f"{key} has no depth statistics (meta/stats.json), so the unit LeRobot's reader returns it in cannot be "
-            f"known: pass --policy.depth_unit set to the reader's --dataset.depth_output_unit")
-    mem, raw = float(_first(stats[key]["max"])), float(_first(disk[key]["max"]))
-    if raw == 0:
-        raise DatasetContractError(f"{key}'s depth is zero everywhere (meta/stats.json max = 0): no depth to read")
-    ratio = mem / raw
-    for unit, metres in schema.DEPTH_UNITS.items():
-        if abs(ratio * metres / schema.DEPTH_UNITS[stored] - 1) < UNIT_RATIO_TOLERANCE:
-            return unit
-    raise DatasetContractError(f"{key}'s statistics in memory are {ratio:g}x those in meta/stats.json, which is no "
-                               f"unit conversion LeRobot makes: pass --policy.depth_unit")
-
-
-def _first(x) -> float:
-    while isinstance(x, (list, tuple)):
-        x = x[0]
-    try:
-        return float(x.reshape(-1)[0])  # numpy / torch
-    except AttributeError:
-        return float(x)
+    units = {}
+    for key in keys:
+        stored = stored_depth_unit(dataset_meta.features, key)
+        if key not in stats or key not in disk:
+            raise DatasetContractError(
+                f"{key} has no depth statistics (meta/stats.json), so the unit LeRobot's reader returns it in cannot "
+                f"be known: pass --policy.depth_unit set to the reader's --dataset.depth_output_unit")
+        mem = float(np.asarray(stats[key]["max"], dtype=np.float64).reshape(-1)[0])
+        raw = float(np.asarray(disk[key]["max"], dtype=np.float64).reshape(-1)[0])
+        if raw == 0:
+            raise DatasetContractError(f"{key}'s depth is zero everywhere (meta/stats.json max = 0): no depth to read")
+        ratio = mem / raw
+        match = [u for u, metres in schema.DEPTH_UNITS.items()
+                 if abs(ratio * metres / schema.DEPTH_UNITS[stored] - 1) < UNIT_RATIO_TOLERANCE]
+        if not match:
+            raise DatasetContractError(f"{key}'s statistics in memory are {ratio:g}x those in meta/stats.json, which "
+                                       f"is no unit conversion LeRobot makes: pass --policy.depth_unit")
+        units[key] = match[0]
+    if len(set(units.values())) != 1:
+        raise DatasetContractError(f"the cameras' depth maps reach the policy in different units {units}; record "
+                                   f"them in one unit")
+    return next(iter(units.values()))

@@ -81,8 +81,9 @@ def batch_to_points(batch: dict, cfg: PerAct3DConfig, device: torch.device | str
         raise ValueError(f"the cameras hold different batch sizes: {sizes}")
     b = rgbs[cameras[0]].shape[0]
     _check_depth_scale(depths, cfg, batch, b)
+    groups = _cameras_by_size(cameras, rgbs)  # cameras of one H x W, back-projected together
     points, valid, colors = [], [], []
-    for group in _cameras_by_size(cameras, rgbs):  # cameras of one H x W, back-projected together
+    for group in groups:
         c, (h, w) = len(group), rgbs[group[0]].shape[-2:]
         depth = torch.stack([depths[cam] for cam in group], 1).reshape(b * c, 1, h, w)  # (B*C, 1, H, W)
         k = torch.stack([ks[cam] for cam in group], 1).flatten(0, 1)  # (B*C, 3, 3)
@@ -91,7 +92,7 @@ def batch_to_points(batch: dict, cfg: PerAct3DConfig, device: torch.device | str
         valid.append(valid_depth_mask(depth, cfg.max_depth_m).reshape(b, c * h * w))
         rgb = torch.stack([rgbs[cam] for cam in group], 1)  # (B, C, 3, H, W)
         colors.append(rgb.permute(0, 1, 3, 4, 2).reshape(b, c * h * w, 3) * 2.0 - 1.0)  # [-1, 1]
-    order = [cam for group in _cameras_by_size(cameras, rgbs) for cam in group]
+    order = [cam for group in groups for cam in group]  # the points' camera order
     points, valid, colors = torch.cat(points, 1), torch.cat(valid, 1), torch.cat(colors, 1)  # (B, N, ...)
     usable = valid & ((points >= lo) & (points < hi)).all(-1)
     empty = (~usable.any(-1)).nonzero().flatten()
@@ -102,12 +103,10 @@ def batch_to_points(batch: dict, cfg: PerAct3DConfig, device: torch.device | str
             n = rgbs[cam].shape[-2] * rgbs[cam].shape[-1]
             counts.append((cam, int(valid[i, start:start + n].sum()), int(usable[i, start:start + n].sum())))
             start += n
-        unit = ("the batch's " + schema.DEPTH_SCALE_KEY) if schema.DEPTH_SCALE_KEY in batch else \
-            f"depth_unit={cfg.depth_unit!r}"
         raise ValueError(
             f"sample {i} has no valid depth point inside the workspace {tuple(cfg.scene_bounds)}: per camera, "
             + ", ".join(f"{schema.depth_key(cam)}: {nv} valid pixels, {nu} in the workspace" for cam, nv, nu in counts)
-            + f" (depth all zero, negative or NaN, depth in another unit than {unit}, or extrinsics that put the "
+            + f" (depth all zero, negative or NaN, depth in another unit than {_declared_unit(batch, cfg)}, or extrinsics that put the "
             "cameras elsewhere)")
 
     state = batch[schema.STATE_KEY].to(dev, torch.float32)
@@ -161,11 +160,14 @@ def _check_depth_scale(depths: dict[str, Tensor], cfg: PerAct3DConfig, batch: di
     near = (median < MIN_MEDIAN_DEPTH_M).nonzero().flatten()
     if near.numel():
         i = int(near[0])
-        unit = (f"the batch's {schema.DEPTH_SCALE_KEY}" if schema.DEPTH_SCALE_KEY in batch
-                else f"depth_unit={cfg.depth_unit!r}")
         raise ValueError(f"sample {i}'s median depth over all cameras is {float(median[i]) * 1000:.2f} mm with "
-                         f"{unit}: the depth maps are in another unit than declared (metres read as millimetres?). "
+                         f"{_declared_unit(batch, cfg)}: the depth maps are in another unit than declared (metres read as millimetres?). "
                          f"Read the dataset as the policy was trained (its config's depth_unit), or declare the unit")
+
+
+def _declared_unit(batch: dict, cfg: PerAct3DConfig) -> str:
+    """Where this batch's depth unit comes from, for error messages."""
+    return f"the batch's {schema.DEPTH_SCALE_KEY}" if schema.DEPTH_SCALE_KEY in batch else f"depth_unit={cfg.depth_unit!r}"
 
 
 def _cameras_by_size(cameras: list[str], rgbs: dict[str, Tensor]) -> list[list[str]]:
