@@ -20,8 +20,9 @@ import json
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from benchmarks.generalization import SECOND_VALIDATION_SEED, VALIDATION_DEMOS, VALIDATION_SEED
-from benchmarks.table1 import drawer_table, evaluate, per_drawer, wilson
+from benchmarks.common import (
+    SECOND_VALIDATION_SEED, VALIDATION_DEMOS, VALIDATION_SEED, drawer_table, evaluate, per_drawer, wilson,
+)
 from lerobot_peract3d import schema
 from lerobot_peract3d.schema import CONDITIONS
 

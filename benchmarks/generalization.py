@@ -27,46 +27,12 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.common import (
+    TRAIN_DATA, VALIDATION_DATA, VALIDATION_DEMOS, VALIDATION_SEED, keyframe_rows, load_policy, load_rows,
+    record_demos,
+)
 from lerobot_peract3d.schema import EXPERT_KEYFRAME_NAMES
 
-TRAIN_DATA = Path("data/open_drawer_keyframes")  # the decoder comparison's demos: random drawers, as the paper drew them
-VALIDATION_DATA = Path("data/validation_keyframes")
-VALIDATION_SEED = 1000
-VALIDATION_DEMOS = 20
-SECOND_VALIDATION_DATA = Path("data/validation2_keyframes")  # 20 more, for choices made on the first set
-SECOND_VALIDATION_SEED = VALIDATION_SEED + VALIDATION_DEMOS
-
-
-def ensure_recorded(root: Path, repo_id: str, seed: int, episodes: int) -> None:
-    if (root / "meta" / "info.json").is_file():
-        return
-    cmd = [sys.executable, "-m", "conversion.record", "--repo-id", repo_id, "--root", str(root), "--episodes",
-           str(episodes), "--condition", "open_drawer", "--drawer", "random", "--seed", str(seed),
-           "--frames", "keyframes", "--every", "10"]
-    print("$ " + " ".join(cmd), flush=True)
-    subprocess.run(cmd, check=True)
-
-
-def keyframe_rows(ds) -> list[tuple[int, int]]:
-    """(dataset index, keyframe step) of every row evaluation would observe: an episode's first frame and its
-    keyframes except the last (whose next keyframe is itself)."""
-    cols = ds.hf_dataset.select_columns(["episode_index", "frame_index", "keyframe.is_keyframe",
-                                         "keyframe.next_index"]).with_format("numpy")[:]
-    ep = np.asarray(cols["episode_index"]).ravel()
-    frame = np.asarray(cols["frame_index"]).ravel()
-    is_kf = np.asarray(cols["keyframe.is_keyframe"]).ravel()
-    nxt = np.asarray(cols["keyframe.next_index"]).ravel()
-    out, step = [], {}
-    for i in range(len(ep)):
-        row_in_episode = i - int(np.argmax(ep == ep[i]))
-        if (frame[i] == 0 or is_kf[i]) and nxt[i] != row_in_episode:
-            step[ep[i]] = step.get(ep[i], -1) + 1
-            out.append((i, step[ep[i]]))
-    return out
-
-
-def load_rows(ds, indices: list[int]) -> list[dict]:
-    return [ds[i] for i in indices]
 
 
 def score(policy, rows: list[dict], steps: list[int], train_targets: dict[int, np.ndarray]) -> list[dict]:
@@ -119,21 +85,6 @@ def scoring_sets(train_ds, val_ds) -> tuple[list[dict], list[int], list[dict], l
         targets.setdefault(k, []).append(train_rows[i]["action"][:3].numpy())
     return (train_rows, train_kf, val_rows, [k for _, k in val_kf],
             {k: np.stack(v) for k, v in targets.items()})
-
-
-def load_policy(checkpoint: Path, policy_args: tuple[str, ...] = ()):
-    """A saved policy with `policy_args` ("KEY=VALUE") overriding its config, parsed as lerobot-eval parses
-    `--policy.KEY=VALUE`, so an offline score and a closed-loop one can run the same setting."""
-    import draccus
-    from lerobot.configs.policies import PreTrainedConfig
-
-    from lerobot_peract3d.modeling_peract3d import PerAct3DPolicy
-
-    try:
-        config = PreTrainedConfig.from_pretrained(checkpoint, cli_overrides=[f"--{a}" for a in policy_args])
-    except draccus.utils.ParsingError as e:  # its message hides the config's own error
-        raise ValueError(f"policy args {list(policy_args)} for {checkpoint}: {e.__cause__ or e}") from e
-    return PerAct3DPolicy.from_pretrained(checkpoint, config=config)
 
 
 def score_checkpoint(checkpoint: Path, out: Path | None, train_data: Path = TRAIN_DATA,
@@ -288,8 +239,8 @@ def main(argv=None) -> int:
         args.variant_fields = variants[args.worker]
         return train_one(args)
 
-    ensure_recorded(args.train_data, "local/open_drawer", 0, 10)
-    ensure_recorded(VALIDATION_DATA, "local/validation", VALIDATION_SEED, VALIDATION_DEMOS)
+    record_demos(args.train_data, "local/open_drawer", 0, 10)
+    record_demos(VALIDATION_DATA, "local/validation", VALIDATION_SEED, VALIDATION_DEMOS)
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": str(args.threads)}
     procs, pending = [], list(args.decoders)
     while pending or procs:

@@ -49,10 +49,11 @@ def _batches(args, n_batches: int):
     from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
 
     if args.dataset is None:
-        from benchmarks.synthetic_scene import frame, to_policy_batch
+        sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the tests' synthetic scene
+        from synthetic_scene import frame, to_policy_batch
 
         frames = [frame(box_centre=(0.05 + 0.03 * i, 0.02 * i, 0.9), seed=i) for i in range(args.batch)]
-        return to_policy_batch(frames), to_policy_batch(frames[:1]), None, "synthetic box scene (benchmarks/synthetic_scene.py)"
+        return to_policy_batch(frames), to_policy_batch(frames[:1]), None, "synthetic box scene (tests/synthetic_scene.py)"
 
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies.factory import make_pre_post_processors

@@ -47,7 +47,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def import_fold(src: Path, out: Path, episodes: list[int], name: str) -> Path:
-    from benchmarks.table1 import run
+    from benchmarks.common import run
 
     root = out / "data" / name
     if not (root / "meta" / "info.json").is_file():
@@ -58,7 +58,7 @@ def import_fold(src: Path, out: Path, episodes: list[int], name: str) -> Path:
 
 
 def train(data: Path, row: str, run_dir: Path, args: argparse.Namespace, slots: threading.Semaphore) -> tuple[Path, float]:
-    from benchmarks.table1 import run
+    from benchmarks.common import run
 
     ckpt = run_dir / "checkpoints" / "last" / "pretrained_model"
     if (ckpt / "model.safetensors").is_file():
@@ -78,7 +78,8 @@ def score_fold(ckpt: Path, train_root: Path, test_root: Path) -> list[dict]:
     import torch
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from benchmarks.generalization import keyframe_rows, load_policy, score
+    from benchmarks.common import keyframe_rows, load_policy
+    from benchmarks.generalization import score
 
     torch.set_num_threads(1)
     policy = load_policy(ckpt)

@@ -28,150 +28,28 @@ evaluated.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
-import os
-import subprocess
 import sys
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from scipy.stats import binomtest
-
+from benchmarks.common import (
+    BIN, DEMO_AUGMENTATION_EVERY, REPO_ID, TRAIN_SEED, VALIDATION_DATA, VALIDATION_DEMOS, VALIDATION_SEED,
+    check_demo_drawers, check_trained_with, drawer_table, evaluate, per_drawer, record_demos, run,
+    training_recipe, wilson,
+)
 from lerobot_peract3d.cards import PAPER_TABLE_I
-from lerobot_peract3d.schema import CONDITIONS, DRAWER_MODES, DRAWERS, EVAL_SEED_OFFSET
+from lerobot_peract3d.schema import CONDITIONS, DRAWER_MODES, EVAL_SEED_OFFSET
 
 ROWS = {  # row name -> (config file, the paper's Table I row)
     PAPER_TABLE_I[mode][0]: (f"configs/{stem}.json", PAPER_TABLE_I[mode][1])
     for mode, stem in (("none", "peract_baseline"), ("full", "full_reconstruction"), ("masked", "masked_reconstruction"))
 }
-REPO_ID = "local/open_drawer"
 DEMOS = 10
-DEMO_AUGMENTATION_EVERY = 10  # PerAct's demo augmentation: every 10th frame besides the keyframes
 SELECTION_CHECKPOINTS = 2  # checkpoints per row scored on the training episodes
 EVAL_SEED = 1000  # lerobot-eval's --seed: episode i of a cell has seed EVAL_SEED_OFFSET + EVAL_SEED + i
-BIN = Path(sys.executable).parent
-
-
-def wilson(successes: int, n: int) -> tuple[float, float]:
-    """Wilson score 95% interval for a binomial proportion, in percent (scipy's)."""
-    if n == 0:
-        return 0.0, 100.0
-    ci = binomtest(successes, n).proportion_ci(confidence_level=0.95, method="wilson")
-    return 100 * float(ci.low), 100 * float(ci.high)
-
-
-def run(cmd: list[str], log: Path, threads: int | None = None, slots: threading.Semaphore | None = None) -> None:
-    """Run one CLI step, its output in `log`; fail loudly with the log's tail. With `slots`, the step waits for
-    one (a core), so that steps started from several threads never run more processes than there are slots."""
-    log.parent.mkdir(parents=True, exist_ok=True)
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    if threads is not None:
-        env["OMP_NUM_THREADS"] = str(threads)
-    with slots or contextlib.nullcontext(), open(log, "w") as f:
-        print(f"$ {' '.join(cmd)}", flush=True)
-        rc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=env).returncode
-    if rc:
-        raise RuntimeError(f"{cmd[0]} failed (exit {rc}); last lines of {log}:\n" + "".join(open(log).readlines()[-30:]))
-
-
-def evaluate(checkpoint: Path, condition: str, episodes: int, out: Path, seed: int, seed_offset: int | None = None,
-             threads: int | None = None, policy_args: tuple[str, ...] = (),
-             slots: threading.Semaphore | None = None) -> list[bool]:
-    """Per-episode successes of one lerobot-eval run (reused if it already ran with the same policy_args);
-    policy_args ("KEY=VALUE") override the checkpoint's policy config, as `--policy.KEY=VALUE`."""
-    info = out / "eval_info.json"
-    args_file = out / "policy_args.json"
-    if info.is_file():
-        ran_with = json.loads(args_file.read_text()) if args_file.is_file() else []
-        if ran_with != list(policy_args):
-            raise RuntimeError(f"{out} holds a run with policy args {ran_with}, not {list(policy_args)}: "
-                               "remove it or pass another output folder")
-    else:
-        cmd = [str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--env.type=robosuite_drawer",
-               f"--env.task={condition}", f"--eval.n_episodes={episodes}", "--eval.batch_size=1",
-               "--policy.device=cpu", f"--seed={seed}", f"--output_dir={out}"]
-        if seed_offset is not None:
-            cmd.append(f"--env.seed_offset={seed_offset}")
-        cmd += [f"--policy.{a}" for a in policy_args]
-        run(cmd, out.with_suffix(".log"), threads, slots)
-        args_file.write_text(json.dumps(list(policy_args)))
-    metrics = json.loads(info.read_text())["per_task"][0]["metrics"]
-    return [bool(s) for s in metrics["successes"]]
-
-
-def per_drawer(successes: dict[str, list[bool]], first_seed: int) -> dict[str, dict]:
-    """Successes per target drawer, pooled over the conditions; episode i of a condition has seed
-    first_seed + i, and that seed draws its drawer. Table I's failures gather on one drawer, which a condition's
-    own 25 episodes (4 to 12 of each drawer on the eval seeds) show too faintly."""
-    from lerobot_peract3d.sim.world import draw_episode
-
-    pooled: dict[str, list[bool]] = {}
-    for condition, ok in successes.items():
-        for i, s in enumerate(ok):
-            pooled.setdefault(draw_episode(first_seed + i, condition).drawer, []).append(bool(s))
-    return {d: {"successes": sum(pooled[d]), "episodes": len(pooled[d])} for d in DRAWERS if d in pooled}
-
-
-def drawer_table(results: dict) -> str:
-    """Markdown: one row per results entry, successes per target drawer (its "per_drawer")."""
-    lines = ["| model | " + " | ".join(DRAWERS) + " |", "|" + "---|" * (len(DRAWERS) + 1)]
-    for row, r in results.items():
-        cells = [f"{v['successes']}/{v['episodes']}" if (v := r["per_drawer"].get(d)) else "-" for d in DRAWERS]
-        lines.append(f"| {row} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
-
-
-FILLED_AT_TRAINING = ("input_features", "output_features")  # policy fields lerobot-train sets from the dataset
-
-
-def training_recipe(config_path: str, data: Path, train_args: list[str]):
-    """The TrainPipelineConfig lerobot-train builds from a row's file, `--data` and `--train-arg`, parsed by the same
-    draccus parser, so a bad KEY=VALUE is refused before anything runs."""
-    import draccus
-    from lerobot.configs.train import TrainPipelineConfig
-
-    import lerobot_peract3d.configuration_peract3d  # noqa: F401  (registers the "peract3d" policy type)
-
-    with draccus.config_type("json"):
-        return draccus.parse(TrainPipelineConfig, config_path,
-                             args=[f"--dataset.root={data}"] + [f"--policy.{a}" for a in train_args])
-
-
-def check_trained_with(checkpoint: Path, recipe) -> None:
-    """A reused training must have been run with the row's recipe (every policy field, and the demos), or the row
-    is not what the table says: a run of an older recipe is refused. A field the saved config lacks (code older
-    than the field) counts as its default, which is what loading that checkpoint gives it: new fields default
-    to the behaviour from before them."""
-    import draccus
-
-    model = checkpoint / "pretrained_model"
-    saved = json.loads((model / "config.json").read_text())
-    defaults = draccus.encode(type(recipe.policy)())
-    expected = {k: v for k, v in draccus.encode(recipe.policy).items() if k not in FILLED_AT_TRAINING}
-    other = {k: saved.get(k, "<missing>") for k, v in expected.items()
-             if saved.get(k, defaults.get(k, "<missing>")) != v}
-    if other:
-        raise RuntimeError(f"{model / 'config.json'} was trained with {other}, not this run's "
-                           f"{ {k: expected[k] for k in other} }: remove its run or pass another --out")
-    trained_on = json.loads((model / "train_config.json").read_text())["dataset"]["root"]
-    if Path(trained_on) != Path(recipe.dataset.root):
-        raise RuntimeError(f"{model / 'train_config.json'} was trained on {trained_on}, not --data "
-                           f"{recipe.dataset.root}: remove its run or pass another --out")
-
-
-def check_demo_drawers(data: Path, drawer: str) -> None:
-    """The recorded demos' drawers must be the ones `--drawer` gives their seeds: a dataset recorded another way
-    would train every row on other demos than the command says."""
-    from conversion.reader import recorded_drawers
-    from lerobot_peract3d.sim.world import draw_episode
-
-    other = {s: d for s, d in recorded_drawers(data).items() if d != draw_episode(s, drawer=drawer).drawer}
-    if other:
-        raise RuntimeError(f"{data} holds demos whose drawers are not --drawer {drawer}'s (seed: drawer {other}): "
-                           "remove it, or pass the --drawer it was recorded with")
 
 
 def main(argv=None) -> int:
@@ -202,10 +80,7 @@ def main(argv=None) -> int:
     select_episodes = max(2, round(DEMOS * args.budget))
     out = args.out / f"budget_{args.budget:g}"
 
-    if not (args.data / "meta" / "info.json").is_file():
-        run([sys.executable, "-m", "conversion.record", "--repo-id", REPO_ID, "--root", str(args.data),
-             "--episodes", str(DEMOS), "--condition", "open_drawer", "--drawer", args.drawer, "--seed", "0",
-             "--frames", args.frames, "--every", str(DEMO_AUGMENTATION_EVERY)], out / "record.log")
+    record_demos(args.data, REPO_ID, TRAIN_SEED, DEMOS, args.drawer, args.frames, out / "record.log")
     from conversion.reader import recorded_seeds
     from conversion.reader import frame_selection
 
@@ -216,9 +91,7 @@ def main(argv=None) -> int:
 
     check_demo_drawers(args.data, args.drawer)
     train_seeds = recorded_seeds(args.data)
-    from benchmarks.generalization import VALIDATION_DATA, VALIDATION_DEMOS, VALIDATION_SEED, ensure_recorded
-
-    ensure_recorded(VALIDATION_DATA, "local/validation", VALIDATION_SEED, VALIDATION_DEMOS)
+    record_demos(VALIDATION_DATA, "local/validation", VALIDATION_SEED, VALIDATION_DEMOS)
 
     results = {}
     policy_args = tuple(args.policy_arg)

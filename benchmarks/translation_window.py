@@ -23,10 +23,11 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.generalization import (
-    SECOND_VALIDATION_DATA, SECOND_VALIDATION_SEED, VALIDATION_DATA, VALIDATION_DEMOS, VALIDATION_SEED,
-    ensure_recorded, load_policy, score, scoring_sets, summarize,
+from benchmarks.common import (
+    SECOND_VALIDATION_DATA, SECOND_VALIDATION_SEED, VALIDATION_DATA, VALIDATION_DEMOS, VALIDATION_SEED, load_policy,
+    record_demos,
 )
+from benchmarks.generalization import score, scoring_sets, summarize
 
 SETS = {"first": (VALIDATION_DATA, VALIDATION_SEED), "second": (SECOND_VALIDATION_DATA, SECOND_VALIDATION_SEED)}
 COLUMNS = ("all", "pregrasp", "grasp")
@@ -67,7 +68,7 @@ def main(argv=None) -> int:
     rows, steps = [], []
     for name in args.sets:
         root, seed = SETS[name]
-        ensure_recorded(root, f"local/validation_{name}", seed, VALIDATION_DEMOS)
+        record_demos(root, f"local/validation_{name}", seed, VALIDATION_DEMOS)
         _, _, set_rows, set_steps, targets = scoring_sets(train_ds, open_dataset(f"local/validation_{name}", root))
         rows, steps = rows + set_rows, steps + set_steps
     results = {}

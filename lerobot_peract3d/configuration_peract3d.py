@@ -1,8 +1,11 @@
 """PerAct3DConfig: Perceiver-Actor with the paper's masked 3D voxel reconstruction, as a LeRobot policy.
 
 Import-cheap on purpose (the plugin's discovery module imports it): only lerobot's config classes and schema.
-Defaults are the paper's: 100^3 grid over the dataset's scene bounds, 5^3 patches, 64 latents x 64, 6 self-attention
-layers, 5 deg rotation bins, masked reconstruction (80% of patches on 50% of samples).
+The defaults are the recipe of Table I's masked row, so `lerobot-train --policy.type=peract3d` trains that policy:
+the paper's sizes (100^3 grid over the dataset's scene bounds, 5^3 patches, 64 latents x 64, 6 self-attention
+layers, 5 deg rotation bins) and masking (80% of patches on 50% of samples), plus what the validation seeds chose
+(docs/experiments.md): masking from the encoder only, colour and finger augmentation, 3 shifted copies and a 6 cm
+translation window at inference, AdamW at lr 1e-3 with a 100-step warm-up and cosine decay over 2500 steps.
 """
 
 from __future__ import annotations
@@ -72,9 +75,10 @@ class PerAct3DConfig(PreTrainedConfig):
         inference_shifts: select_action runs the network on this many copies of the scene (1, 3 or 5): the
             first as observed, the others shifted by half a patch along every axis (corners of a tetrahedron).
             The translation is the median of the copies' (shifted back), the other heads the argmax of their
-            summed log-probabilities. 1: one pass.
+            summed log-probabilities. 1: one pass (3: docs/results/inference_shifts.md).
         translation_window_cm: select_action's translation is the probability-weighted mean of the candidate
-            voxels within this radius (cm) of the most likely one, per copy; 0: that voxel's centre (PerAct).
+            voxels within this radius (cm) of the most likely one, per copy; 0: that voxel's centre (PerAct;
+            6: docs/results/translation_window.md).
         reconstruction: "none" (PerAct), "full" or "masked" (the paper's rows).
         mask_ratio: fraction of patches hidden on a masked sample (paper: 0.8).
         mask_sample_fraction: fraction of a batch's samples that are masked (paper: 0.5).
@@ -90,13 +94,14 @@ class PerAct3DConfig(PreTrainedConfig):
         aug_yaw_deg, aug_yaw_step_deg: yaw range and step, degrees (PerAct: +-45 in 5-degree steps).
         aug_max_tries: draws before a sample is left unaugmented (PerAct resamples when the target leaves the grid).
         aug_color_prob: probability a training sample is recoloured (0: off, PerAct's recipe); needs `augment`.
+            0.5 was chosen on the validation seeds (docs/experiments.md).
         aug_color_cell_m: edge of the world-aligned cells that each get their own colour transform, metres
             (<= 0: one transform per sample).
         aug_color_gain, aug_color_shift: per-channel gain U(1 +- gain) and shift U(+-shift), in [0, 1] colour
             units; the defaults take mid-grey anywhere from black to white.
         aug_finger_m: a closed gripper's finger positions in the proprio move apart or together by
             U(+-aug_finger_m) metres per sample (0: off, PerAct's recipe); needs `augment`. Where closed fingers
-            stop is the held bar's size, which the demos show for one bar only.
+            stop is the held bar's size, which the demos show for one bar only (0.01: docs/results/finger_width.md).
         optimizer_lr, optimizer_weight_decay, optimizer_betas: AdamW (PerAct: LAMB, lr 5e-4, weight decay 1e-6).
         scheduler_warmup_steps, scheduler_decay_steps, scheduler_decay_lr: linear warm-up, then cosine decay
             (LeRobot's cosine_decay_with_warmup; warm-up 0 = constant lr as PerAct).
@@ -144,8 +149,8 @@ class PerAct3DConfig(PreTrainedConfig):
     local_skip_radius: int = 2  # the offsets see the voxel content of the patches within +-this many patches
     local_readout_dim: int | None = None  # the decoded latents' readout into the U-Net (None: local_channels)
     inference_patches: int = 8  # select_action computes in-patch offsets at this many most likely patches
-    inference_shifts: int = 1  # select_action's copies of the scene, shifted by half a patch (1, 3 or 5; 1: off)
-    translation_window_cm: float = 0.0  # select_action's translation: mean of log p(voxel) within this of the argmax
+    inference_shifts: int = 3  # select_action's copies of the scene, shifted by half a patch (1, 3 or 5; 1: off)
+    translation_window_cm: float = 6.0  # select_action's translation: mean of log p(voxel) within this of the argmax
 
     # objectives
     reconstruction: str = "masked"  # "none" (PerAct) | "full" | "masked"
@@ -171,20 +176,20 @@ class PerAct3DConfig(PreTrainedConfig):
     aug_yaw_deg: float = 45.0
     aug_yaw_step_deg: float = 5.0
     aug_max_tries: int = 10
-    aug_color_prob: float = 0.0
+    aug_color_prob: float = 0.5
     aug_color_cell_m: float = 0.1
     aug_color_gain: float = 0.5
     aug_color_shift: float = 0.25
-    aug_finger_m: float = 0.0
+    aug_finger_m: float = 0.01
 
-    # optimizer: PerAct uses LAMB, which torch lacks; AdamW with PerAct's lr and weight decay
-    optimizer_lr: float = 5e-4
+    # optimizer: PerAct uses LAMB (lr 5e-4), which torch lacks; AdamW at twice that lr, PerAct's weight decay
+    optimizer_lr: float = 1e-3
     optimizer_weight_decay: float = 1e-6
     optimizer_betas: tuple[float, float] = (0.9, 0.999)
     # lr schedule: linear warm-up to optimizer_lr, then cosine decay to scheduler_decay_lr over
     # scheduler_decay_steps (LeRobot scales both down when training is shorter); warm-up 0 = constant lr
-    scheduler_warmup_steps: int = 200
-    scheduler_decay_steps: int = 6000
+    scheduler_warmup_steps: int = 100
+    scheduler_decay_steps: int = 2500
     scheduler_decay_lr: float = 5e-5
 
     def __post_init__(self):

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from benchmarks.synthetic_scene import render
+from synthetic_scene import render
 
 NEAR, FAR = 0.01, 4.5
 PYREP_FROM_OPENCV = np.diag([-1.0, -1.0, 1.0, 1.0])

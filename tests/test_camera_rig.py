@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from benchmarks.synthetic_scene import frame
+from synthetic_scene import frame
 from lerobot_peract3d import schema
 from tiny_configs import TINY_POLICY
 

@@ -9,7 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from benchmarks.table1 import check_demo_drawers, check_trained_with, evaluate, markdown, training_recipe, wilson
+from benchmarks.common import check_demo_drawers, check_trained_with, evaluate, training_recipe, wilson
+from benchmarks.table1 import markdown
 from lerobot_peract3d import schema
 from tiny_configs import RECORDED_REPO, RECORDED_SEEDS
 
@@ -57,13 +58,13 @@ def test_train_with_in_training_eval_then_lerobot_eval(recorded_dataset, tmp_pat
 
     # the closed-loop validation tool on the same checkpoint: lerobot-eval on the validation seeds' poses
     from benchmarks import closed_loop_validation
-    from benchmarks.generalization import VALIDATION_SEED
+    from benchmarks.common import VALIDATION_SEED
 
     val = tmp_path / "validation"
     ckpt = out / "checkpoints" / "last" / "pretrained_model"
     assert closed_loop_validation.main([str(ckpt), "--episodes", "1", "--conditions", "open_drawer", "--out",
                                         str(val), "--json", str(val / "results.json"),
-                                        "--policy-arg", "inference_shifts=3"]) == 0
+                                        "--policy-arg", "inference_shifts=1"]) == 0
     result = json.loads((val / "results.json").read_text())
     (cell,) = result["results"][str(ckpt)]["cells"].values()
     assert cell["episodes"] == 1 and result["seed"] == VALIDATION_SEED
@@ -71,21 +72,21 @@ def test_train_with_in_training_eval_then_lerobot_eval(recorded_dataset, tmp_pat
     assert result["results"][str(ckpt)]["per_drawer"] == {"top": {"successes": cell["successes"], "episodes": 1}}
     with pytest.raises(SystemExit):  # training seeds are no validation seeds
         closed_loop_validation.main([str(ckpt), "--first-seed", "5", "--episodes", "1", "--out", str(val)])
-    assert result["policy_args"] == ["inference_shifts=3"]
+    assert result["policy_args"] == ["inference_shifts=1"]
     log = next(val.glob("*/open_drawer.log")).read_text()
     assert f"'seed': {VALIDATION_SEED}," in log and "'seed_offset': 0," in log  # lerobot-eval's config: not eval seeds
-    assert "'inference_shifts': 3," in log  # the override reached the policy lerobot-eval built
+    assert "'inference_shifts': 1," in log  # the override (the default is 3) reached the policy lerobot-eval built
     # a finished evaluation is reused only with the policy args it ran with
     folder = next(val.glob("*/open_drawer"))
-    assert evaluate(ckpt, "open_drawer", 1, folder, seed=VALIDATION_SEED, policy_args=("inference_shifts=3",)) == [
+    assert evaluate(ckpt, "open_drawer", 1, folder, seed=VALIDATION_SEED, policy_args=("inference_shifts=1",)) == [
         cell["successes"] == 1]
-    with pytest.raises(RuntimeError, match=r"policy args \['inference_shifts=3'\], not \[\]"):
+    with pytest.raises(RuntimeError, match=r"policy args \['inference_shifts=1'\], not \[\]"):
         evaluate(ckpt, "open_drawer", 1, folder, seed=VALIDATION_SEED)
     # the offline scorer parses the same overrides the same way
-    from benchmarks.generalization import load_policy
+    from benchmarks.common import load_policy
 
-    assert load_policy(ckpt, ("inference_shifts=3",)).config.inference_shifts == 3
-    assert load_policy(ckpt).config.inference_shifts == 1
+    assert load_policy(ckpt, ("inference_shifts=1",)).config.inference_shifts == 1
+    assert load_policy(ckpt).config.inference_shifts == 3
     with pytest.raises(ValueError, match=r"inference_shifts=2.*must be one of \(1, 3, 5\)"):
         load_policy(ckpt, ("inference_shifts=2",))
 
@@ -106,7 +107,7 @@ def test_seed_offset_replays_training_episodes_and_eval_seeds_are_apart():
 
 
 def test_per_drawer_pools_conditions_by_the_drawer_each_seed_draws():
-    from benchmarks.table1 import per_drawer
+    from benchmarks.common import per_drawer
     from lerobot_peract3d.sim.world import draw_episode
 
     first = 101000
@@ -159,7 +160,7 @@ def test_table1_reuses_a_training_only_if_it_ran_with_its_recipe(tmp_path, capsy
     with pytest.raises(RuntimeError, match=r"\{'aug_color_prob': '<missing>'\}"):
         check_trained_with(checkpoint, recipe)
     # a field missing at the value its default gives is what loading the checkpoint gives it: reusable
-    recipe = training_recipe(config_file, data, ["aug_color_prob=.25", "translation_window_cm=0"])
+    recipe = training_recipe(config_file, data, ["aug_color_prob=.25", "translation_window_cm=6"])
     saved["aug_color_prob"] = 0.25
     del saved["translation_window_cm"]
     (model / "config.json").write_text(json.dumps(saved))

@@ -5,7 +5,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from benchmarks.synthetic_scene import frame, to_policy_batch
+from synthetic_scene import frame, to_policy_batch
 
 from lerobot_peract3d import schema
 from lerobot_peract3d.configuration_peract3d import PerAct3DConfig

@@ -26,7 +26,7 @@ PROGRAM = textwrap.dedent(f"""
     import lerobot_policy_peract3d  # noqa: F401
     assert "peract3d" in PreTrainedConfig.get_known_choices(), PreTrainedConfig.get_known_choices()
 
-    from benchmarks.synthetic_scene import frame, to_policy_batch
+    from synthetic_scene import frame, to_policy_batch
     from lerobot_peract3d.modeling_peract3d import PerAct3DPolicy
     from lerobot_peract3d.processor_peract3d import make_peract3d_pre_post_processors
 

@@ -6,7 +6,7 @@ import json
 import pytest
 import torch
 
-from benchmarks.synthetic_scene import frame
+from synthetic_scene import frame
 
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import make_policy, make_pre_post_processors

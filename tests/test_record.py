@@ -1,4 +1,5 @@
-"""The recorder on the real world and LeRobot's real dataset reader/writer."""
+"""The recorder on the real world and LeRobot's real dataset reader/writer. The write path shared with the
+importer is killed at every stage in test_write_path.py."""
 
 import json
 import os
@@ -13,8 +14,8 @@ import pytest
 import torch
 
 from conversion import record
-from conversion.reader import dataset_problems, open_dataset
-from conversion.staging import KILL_AT_ENV, staging_dir
+from conversion.reader import open_dataset
+from conversion.staging import staging_dir
 from lerobot_peract3d import schema
 from lerobot_peract3d.geometry import depth_to_world_points, valid_depth_mask
 
@@ -45,6 +46,7 @@ def test_read_back_matches_live_simulation(recorded, world):
 
     ds = LeRobotDataset(REPO, root=recorded, depth_output_unit="m")
     assert ds.meta.total_episodes == len(RECORDED_SEEDS) and ds.num_frames > 200
+    assert len(list((recorded / "data").rglob("*.parquet"))) == 1  # one run's episodes packed as LeRobot packs them
     meta = json.loads((recorded / schema.METADATA_FILE).read_text())
     assert meta["workspace_bounds"] == list(schema.WORKSPACE_BOUNDS)
     item = ds[0]
@@ -314,55 +316,6 @@ def test_resume_refuses_an_inconsistent_dataset_and_overwrites_nothing(recorded,
     assert {p: p.read_bytes() for p in root.rglob("*") if p.is_file()} == before
     with pytest.raises(DatasetError, match=expected.replace(".", r"\.")):
         open_dataset(REPO, root)
-
-
-# (stage, episodes in the dataset once recovered): a finished episode is never lost, a partial one is dropped
-KILL_STAGES = [("episode_written", 2), ("episode_staged", 3), ("merged", 3), ("journal", 3), ("old_root_aside", 3),
-               ("merged_in", 3)]
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("stage,episodes", KILL_STAGES)
-def test_kill_at_every_stage_of_the_write_loses_no_finished_episode(recorded, tmp_path, stage, episodes):
-    """SIGKILL the recorder at each stage of its write path (fault points in conversion/staging.py and record.py):
-    root is always a consistent committed dataset or absent mid-swap; the reader recovers it with every finished
-    episode, and --resume then continues with the next seed. 2 episodes (seeds 8, 9) are there before."""
-    import shutil
-
-    root = tmp_path / "ds"
-    shutil.copytree(recorded, root)
-    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), KILL_AT_ENV: stage}
-    cmd = [sys.executable, "-m", "conversion.record", *_args(root, "--episodes", "1", "--resume")]
-    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
-    assert r.returncode == -signal.SIGKILL, r.stderr[-2000:]
-    if root.exists():
-        assert dataset_problems(root) == []  # never a half-written root
-    else:
-        assert stage == "old_root_aside"
-    ds = open_dataset(REPO, root)
-    assert ds.meta.total_episodes == episodes and not staging_dir(root).exists()
-    _ = ds[ds.num_frames - 1]
-    assert record.main(_args(root, "--episodes", "1", "--resume")) == 0
-    ds = open_dataset(REPO, root)
-    seeds = sorted(set(np.stack(ds.hf_dataset.with_format("numpy")[schema.EPISODE_SEED_KEY]).ravel().tolist()))
-    assert seeds == list(range(8, 8 + episodes + 1))  # nothing lost, nothing recorded twice
-    assert dataset_problems(root) == []
-
-
-@pytest.mark.slow
-def test_ten_episodes_pack_into_lerobots_files(tmp_path):
-    """10 episodes -> as many files as LeRobot's own writer makes for them in one go (one data file and one
-    episodes file below 100 MB), not one pair per episode; and no Arrow copy of the episodes and merges is left in
-    HF datasets' cache (the recorder's loads use a scratch cache)."""
-    import datasets
-
-    cache = Path(datasets.config.HF_DATASETS_CACHE)
-    root = tmp_path / "ds"
-    assert record.main(_args(root, "--episodes", "10", "--seed", "20", "--frames", "keyframes", "--every", "50")) == 0
-    assert Path(datasets.config.HF_DATASETS_CACHE) == cache and not list(cache.rglob("*.arrow"))
-    assert len(list((root / "data").rglob("*.parquet"))) == 1
-    assert len(list((root / "meta" / "episodes").rglob("*.parquet"))) == 1
-    assert open_dataset(REPO, root).meta.total_episodes == 10
 
 
 @pytest.mark.slow

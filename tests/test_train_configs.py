@@ -36,7 +36,7 @@ def parse(path: Path, args=()) -> TrainPipelineConfig:
         return draccus.parse(TrainPipelineConfig, str(path), args=list(args))
 
 
-def test_table1_configs_parse_and_share_hyperparameters():
+def test_table1_configs_parse_and_state_only_their_row():
     assert sorted(p.stem for p in (REPO / "configs").glob("*.json")) == sorted([*CONFIGS, "rlbench_open_drawer"])
     cfgs = {name: parse(REPO / "configs" / f"{name}.json") for name in CONFIGS}
     for name, cfg in cfgs.items():
@@ -44,38 +44,44 @@ def test_table1_configs_parse_and_share_hyperparameters():
         assert cfg.policy.reconstruction == CONFIGS[name]
         assert cfg.dataset.repo_id == "local/open_drawer" and cfg.dataset.root == "data/open_drawer_cycle_keyframes"
         assert cfg.dataset.depth_output_unit == "m"
-        assert cfg.policy.device == "cpu" and cfg.policy.push_to_hub is False and cfg.wandb.enable is False
+        assert cfg.policy.push_to_hub is False and cfg.wandb.enable is False
         assert cfg.num_workers in (0, 1) and cfg.env_eval_freq == 0
         assert 0 < cfg.save_freq <= cfg.steps  # periodic checkpoints, so a run can be resumed
         cfg.validate()  # what lerobot-train runs after parsing (presets, output dir, hub checks)
         assert cfg.optimizer.lr == cfg.policy.optimizer_lr
-
-    def shared(cfg: TrainPipelineConfig) -> dict:
-        policy = {k: v for k, v in draccus.encode(cfg.policy).items() if k != "reconstruction"}
-        run = {k: getattr(cfg, k) for k in ("seed", "batch_size", "steps", "num_workers", "log_freq", "save_freq")}
-        return {"policy": policy, "run": run, "optimizer": draccus.encode(cfg.optimizer)}
-
-    base = shared(cfgs["peract_baseline"])
-    assert base["policy"]["voxel_size"] == 100 and base["run"]["batch_size"] == 8
-    for name in ("full_reconstruction", "masked_reconstruction"):
-        assert shared(cfgs[name]) == base, name
-    masked = cfgs["masked_reconstruction"].policy
-    assert (masked.mask_ratio, masked.mask_sample_fraction) == (0.8, 0.5)  # the paper's masking
-    assert masked.mask_scope == "encoder"  # chosen on the validation seeds (README, Table I)
-    assert all(c.policy.inference_shifts == 3 for c in cfgs.values())  # chosen on the validation seeds too
-    assert all(c.policy.aug_color_prob == 0.5 for c in cfgs.values())  # and so were colour augmentation and cycled demos
-    assert all(c.policy.aug_finger_m == 0.01 for c in cfgs.values())  # and finger augmentation (finger_width.md)
-    assert all(c.policy.translation_window_cm == 6.0 for c in cfgs.values())  # and translation_window.md's window
+        # a config says its row and nothing else of the policy: the rest is PerAct3DConfig's defaults
+        stated = json.loads((REPO / "configs" / f"{name}.json").read_text())["policy"]
+        assert set(stated) == {"type", "reconstruction"}, name
+        assert cfg.steps == cfg.policy.scheduler_decay_steps  # the default schedule spans the recipe's run
+    runs = {name: {k: getattr(cfg, k) for k in ("seed", "batch_size", "steps", "num_workers", "log_freq", "save_freq")}
+            for name, cfg in cfgs.items()}
+    assert len({json.dumps(r, sort_keys=True) for r in runs.values()}) == 1 and runs["peract_baseline"]["batch_size"] == 8
 
 
-def test_rlbench_config_is_the_masked_row_on_the_imported_dataset():
-    """No camera, bound or unit in it: the policy takes them from the imported dataset."""
-    rlbench, masked = parse(REPO / "configs" / "rlbench_open_drawer.json"), parse(REPO / "configs" / "masked_reconstruction.json")
-    assert draccus.encode(rlbench.policy) == draccus.encode(masked.policy)
-    assert rlbench.policy.cameras is None and rlbench.policy.scene_bounds is None and rlbench.policy.depth_unit is None
-    assert rlbench.dataset.root == "data/rlbench_open_drawer" and rlbench.dataset.depth_output_unit == "mm"  # LeRobot's
-    assert {k: getattr(rlbench, k) for k in ("seed", "batch_size", "steps")} == \
-        {k: getattr(masked, k) for k in ("seed", "batch_size", "steps")}
+def test_defaults_are_the_masked_row_of_table1():
+    """`lerobot-train --policy.type=peract3d` trains the policy of Table I's masked row: the same config, so the
+    same weights from the same seed and the same loss on the same batch."""
+    import torch
+
+    from lerobot_peract3d.modeling_peract3d import PerAct3DPolicy
+    from synthetic_scene import frame, to_policy_batch
+
+    masked = parse(REPO / "configs" / "masked_reconstruction.json").policy
+    default = PerAct3DConfig()
+    assert draccus.encode(default) == draccus.encode(masked)
+    assert (default.mask_ratio, default.mask_sample_fraction) == (0.8, 0.5)  # the paper's masking
+    # chosen on the validation seeds (docs/experiments.md)
+    assert (default.mask_scope, default.inference_shifts, default.translation_window_cm) == ("encoder", 3, 6.0)
+    assert (default.aug_color_prob, default.aug_finger_m) == (0.5, 0.01)
+    batch = to_policy_batch([frame(seed=0)])
+    losses, weights = [], []
+    for cfg in (default, masked):
+        torch.manual_seed(0)
+        policy = PerAct3DPolicy(cfg)
+        weights.append(policy.state_dict())
+        losses.append(policy.forward(batch)[0])
+    assert weights[0].keys() == weights[1].keys() and all(weights[0][k].equal(weights[1][k]) for k in weights[0])
+    assert losses[0].equal(losses[1])
 
 
 def test_configs_lr_schedule_spans_the_run_and_bad_fields_are_refused():

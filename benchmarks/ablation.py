@@ -1,0 +1,342 @@
+"""Does masked 3D reconstruction help? Settings x rows x training seeds, closed loop on the validation seeds.
+
+    python -m benchmarks.ablation --settings three_demos --seeds 1000 1001 1002     # one setting, 9 cells
+    python -m benchmarks.ablation --settings paper recipe three_demos --jobs 2       # the whole grid
+
+A cell is one real `lerobot-train` of a row's `configs/` file with the setting's policy fields and training seed,
+then `lerobot-eval` of its last checkpoint on every condition, on the validation seeds (`--episodes` from 1000,
+`--env.seed_offset=0`: never the evaluation seeds), then `benchmarks.reconstruction_quality` on the validation
+demos. Every step runs on one thread, `--jobs` at once; finished steps are reused (a reused training must hold the
+cell's recipe: table1's check). After each cell the report is rewritten (`--report`.json / .md / .png), so an
+interrupted grid keeps what it finished; a progress line per cell gives the time it took and an ETA.
+
+The report: success per cell and condition; per setting, each row's mean and range over seeds; the paired
+difference of each reconstruction row against PerAct (same training seeds, same episode seeds) with a 95%
+bootstrap interval (training seeds resampled, then the paired episodes within each), and the seeds a 5-point
+difference would need (80% power, two-sided 5%, from the spread of the per-seed differences).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.common import (
+    BIN, REPO_ID, TRAIN_SEED, VALIDATION_DATA, VALIDATION_DEMOS, VALIDATION_SEED, check_trained_with, evaluate,
+    record_demos, run, training_recipe,
+)
+from benchmarks.table1 import ROWS
+from lerobot_peract3d.schema import CONDITIONS
+
+BASELINE = "PerAct"
+MODES = {"PerAct": "none", "w/ Full Reconstruction": "full", "w/ Masked Reconstruction": "masked"}
+SUMMARY_EFFECT_POINTS = 5.0  # the difference whose seed count the report gives
+BOOTSTRAP_DRAWS = 10_000
+
+
+@dataclass(frozen=True)
+class Setting:
+    """One protocol: the demos trained on and the policy fields that differ from the rows' configs."""
+
+    description: str
+    demos: int  # training demos, seeds from 0, drawers in turn (top, middle, bottom)
+    policy: dict = field(default_factory=dict)  # --policy.KEY=VALUE for every row
+    steps: int = 2500
+
+    def data(self) -> Path:
+        return Path(f"data/open_drawer_cycle{self.demos}_keyframes")
+
+
+PAPER_PROTOCOL = {"aug_color_prob": 0.0, "aug_finger_m": 0.0, "mask_scope": "input", "inference_shifts": 1,
+                  "translation_window_cm": 0.0}
+SETTINGS = {
+    "paper": Setting("the paper's protocol: SE(3) augmentation only, masking at the input, argmax translation, "
+                     "10 demos", 10, PAPER_PROTOCOL),
+    "three_demos": Setting("the current recipe from 3 demos, one per drawer", 3),
+    "recipe": Setting("the current recipe, 10 demos", 10),
+}
+
+
+# Cells of the "recipe" setting that ran before this benchmark, with the same recipe, data and validation seeds:
+# (seed) -> (the committed closed_loop_validation JSON, its checkpoint folder per row). Their first --episodes
+# episodes per condition are reused; their checkpoints are not kept, so they have no reconstruction scores.
+COMMITTED_RECIPE_CELLS = {
+    1000: ("docs/results/closed_loop_validation_window.json", "outputs/table1_finger"),
+    1001: ("docs/results/closed_loop_validation_window_seed1001.json", "outputs/table1_finger_seed1001"),
+}
+
+
+@dataclass(frozen=True)
+class Cell:
+    setting: str
+    row: str
+    seed: int
+
+    def folder(self, out: Path) -> Path:
+        return out / self.setting / Path(ROWS[self.row][0]).stem / f"seed{self.seed}"
+
+
+def train_args(setting: Setting, steps: int) -> list[str]:
+    """The policy overrides of a cell's training: the setting's fields, and the cosine decay over its steps."""
+    return [f"{k}={v}" for k, v in setting.policy.items()] + [f"scheduler_decay_steps={steps}"]
+
+
+def committed_cell(cell: Cell, episodes: int, conditions: list[str]) -> dict | None:
+    """A recipe cell from COMMITTED_RECIPE_CELLS, or None."""
+    if cell.setting != "recipe" or cell.seed not in COMMITTED_RECIPE_CELLS:
+        return None
+    path, run = COMMITTED_RECIPE_CELLS[cell.seed]
+    report = json.loads(Path(path).read_text())
+    if report["seed"] != VALIDATION_SEED or report["episodes"] < episodes:
+        raise RuntimeError(f"{path} does not hold validation episodes {VALIDATION_SEED} to {VALIDATION_SEED + episodes - 1}")
+    checkpoint = f"{run}/budget_1/{Path(ROWS[cell.row][0]).stem}/train/checkpoints/002500/pretrained_model"
+    cells = report["results"][checkpoint]["cells"]
+    return {"setting": cell.setting, "row": cell.row, "seed": cell.seed, "steps": 2500, "source": path,
+            "train_seconds": None, "cell_seconds": 0.0,
+            "successes": {c: [bool(s) for s in cells[c]["per_episode"][:episodes]] for c in conditions},
+            "reconstruction_quality": {"note": "checkpoint not kept"}}
+
+
+def run_cell(cell: Cell, args: argparse.Namespace, slots: threading.Semaphore) -> dict:
+    """Train, evaluate and score one cell (each step reused when done); its results as a dict."""
+    setting = SETTINGS[cell.setting]
+    steps = max(10, round(setting.steps * args.budget))
+    if args.budget == 1 and (done := committed_cell(cell, args.episodes, args.conditions)) is not None:
+        return done
+    result_json = cell.folder(args.out) / "cell.json"
+    if result_json.is_file():
+        done = json.loads(result_json.read_text())
+        if done["steps"] == steps and all(len(done["successes"].get(c, [])) == args.episodes for c in args.conditions):
+            return done
+    folder = cell.folder(args.out)
+    config = ROWS[cell.row][0]
+    extra = train_args(setting, steps)
+    recipe = training_recipe(config, setting.data(), extra)
+    train_dir = folder / "train"
+    last = train_dir / "checkpoints" / f"{steps:06d}"
+    start = time.perf_counter()
+    train_seconds = None
+    if not last.is_dir():
+        if train_dir.exists():
+            raise RuntimeError(f"{train_dir} holds an unfinished run: remove it or resume it with lerobot-train")
+        run([str(BIN / "lerobot-train"), f"--config_path={config}", f"--dataset.root={setting.data()}",
+             f"--dataset.repo_id={REPO_ID}", f"--steps={steps}", f"--save_freq={steps}", f"--seed={cell.seed}",
+             f"--output_dir={train_dir}"] + [f"--policy.{a}" for a in extra],
+            train_dir.with_suffix(".log"), threads=1, slots=slots)
+        train_seconds = time.perf_counter() - start
+    check_trained_with(last, recipe)
+    model = last / "pretrained_model"
+    trained_seed = json.loads((model / "train_config.json").read_text())["seed"]
+    if trained_seed != cell.seed:
+        raise RuntimeError(f"{model} was trained with seed {trained_seed}, not {cell.seed}: remove its run")
+    # inference fields of the setting (shifts, window) are in the trained config already
+    successes = {c: evaluate(model, c, args.episodes, folder / f"eval_{c}", seed=VALIDATION_SEED, seed_offset=0,
+                             threads=1, slots=slots) for c in args.conditions}
+    quality_json = folder / "reconstruction_quality.json"
+    if not quality_json.is_file():
+        run([sys.executable, "-m", "benchmarks.reconstruction_quality", str(model), "--demos",
+             str(args.quality_demos), "--json", str(quality_json)], folder / "reconstruction_quality.log",
+            threads=1, slots=slots)
+    result = {"setting": cell.setting, "row": cell.row, "seed": cell.seed, "steps": steps,
+              "train_seconds": train_seconds, "cell_seconds": time.perf_counter() - start,
+              "successes": {c: [bool(s) for s in ok] for c, ok in successes.items()},
+              "reconstruction_quality": json.loads(quality_json.read_text())}
+    result_json.write_text(json.dumps(result, indent=2))
+    return result
+
+
+def finished_cells(args: argparse.Namespace) -> list[dict]:
+    """Every finished cell under --out with these episodes and conditions, from this run or another (several
+    ablation processes may share --out on disjoint cells: the report holds them all), and the committed ones."""
+    cells = []
+    for path in sorted(args.out.glob("*/*/seed*/cell.json")):
+        c = json.loads(path.read_text())
+        if all(len(c["successes"].get(k, [])) == args.episodes for k in args.conditions):
+            cells.append({**c, "successes": {k: c["successes"][k] for k in args.conditions}})
+    if args.budget == 1:
+        for seed in COMMITTED_RECIPE_CELLS:
+            for row in MODES:
+                if not any((c["setting"], c["row"], c["seed"]) == ("recipe", row, seed) for c in cells):
+                    cells.append(committed_cell(Cell("recipe", row, seed), args.episodes, args.conditions))
+    return cells
+
+
+def success_matrix(cells: list[dict], setting: str, row: str, seeds: list[int], conditions: list[str]) -> np.ndarray:
+    """(seeds, conditions x episodes) 0/1 successes of one row, seeds and episodes in a fixed order."""
+    by_seed = {c["seed"]: c for c in cells if c["setting"] == setting and c["row"] == row}
+    return np.array([[s for cond in conditions for s in by_seed[seed]["successes"][cond]] for seed in seeds],
+                    dtype=float)
+
+
+def paired_difference(row: np.ndarray, baseline: np.ndarray, rng: np.random.Generator) -> dict:
+    """Mean difference in success points (row - baseline) over seeds x paired episodes, its 95% bootstrap interval
+    (seeds resampled, then episodes within each resampled seed), and the seeds a 5-point difference would need."""
+    diff = 100 * (row - baseline)  # (S, E) in points
+    s, e = diff.shape
+    seed_draw = rng.integers(0, s, size=(BOOTSTRAP_DRAWS, s))
+    episode_draw = rng.integers(0, e, size=(BOOTSTRAP_DRAWS, s, e))
+    boot = diff[seed_draw[..., None], episode_draw].mean(axis=(1, 2))
+    per_seed = diff.mean(1)
+    sd = float(per_seed.std(ddof=1)) if s > 1 else float("nan")
+    z = 1.959964 + 0.841621  # two-sided 5%, 80% power
+    needed = math.ceil((z * sd / SUMMARY_EFFECT_POINTS) ** 2) if s > 1 and sd > 0 else None
+    return {"mean_points": float(diff.mean()), "ci95": [float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))],
+            "per_seed_points": [float(x) for x in per_seed], "per_seed_sd_points": sd,
+            f"seeds_for_{SUMMARY_EFFECT_POINTS:g}_points": needed}
+
+
+def summarize(cells: list[dict], conditions: list[str]) -> dict:
+    rng = np.random.default_rng(0)
+    out = {}
+    for setting in dict.fromkeys(c["setting"] for c in cells):
+        rows = {r: sorted(c["seed"] for c in cells if c["setting"] == setting and c["row"] == r) for r in MODES}
+        entry = {"description": SETTINGS[setting].description, "rows": {}, "paired": {}}
+        for r, seeds in rows.items():
+            if seeds:
+                m = success_matrix(cells, setting, r, seeds, conditions)
+                pct = 100 * m.mean(1)
+                entry["rows"][r] = {"seeds": seeds, "success_pct": [float(x) for x in pct], "mean": float(pct.mean()),
+                                    "min": float(pct.min()), "max": float(pct.max())}
+        for r in MODES:
+            if r == BASELINE:
+                continue
+            common = sorted(set(rows[r]) & set(rows[BASELINE]))
+            if common:
+                entry["paired"][r] = {"seeds": common, **paired_difference(
+                    success_matrix(cells, setting, r, common, conditions),
+                    success_matrix(cells, setting, BASELINE, common, conditions), rng)}
+        out[setting] = entry
+    return out
+
+
+def markdown(cells: list[dict], summary: dict, conditions: list[str], episodes: int) -> str:
+    lines = [f"Closed loop on the validation seeds {VALIDATION_SEED}-{VALIDATION_SEED + episodes - 1} "
+             f"(`--env.seed_offset=0`), {episodes} episodes per condition; successes per cell.", "",
+             "| setting | row | seed | " + " | ".join(conditions) + " | total | hidden IoU | visible IoU "
+             "| hidden RGB err | train min |", "|" + "---|" * (len(conditions) + 8)]
+    for c in sorted(cells, key=lambda c: (c["setting"], list(MODES).index(c["row"]), c["seed"])):
+        q = c["reconstruction_quality"]
+        iou = [f"{q[k]['occupancy_iou']:.2f}" if k in q else "-" for k in ("hidden", "visible")]
+        rgb = f"{q['hidden']['rgb_error']:.3f}" if "hidden" in q else "-"
+        total = sum(sum(v) for v in c["successes"].values())
+        minutes = (f"{c['train_seconds'] / 60:.0f}" if c.get("train_seconds") else
+                   "committed" if c.get("source") else "reused")
+        lines.append(f"| {c['setting']} | {c['row']} | {c['seed']} | "
+                     + " | ".join(str(sum(c["successes"][k])) for k in conditions)
+                     + f" | {total}/{episodes * len(conditions)} | {iou[0]} | {iou[1]} | {rgb} | {minutes} |")
+    lines += ["", "Per setting: each row's success over its seeds, and the paired difference against PerAct "
+              "(points; 95% bootstrap interval over training seeds and paired episodes).", ""]
+    for setting, entry in summary.items():
+        lines += [f"**{setting}**: {entry['description']}", ""]
+        for r, v in entry["rows"].items():
+            lines.append(f"- {r}: mean {v['mean']:.1f}% over seeds {v['seeds']} (range {v['min']:.1f}-{v['max']:.1f})")
+        for r, p in entry["paired"].items():
+            need = p[f"seeds_for_{SUMMARY_EFFECT_POINTS:g}_points"]
+            lines.append(f"- {r} - PerAct: {p['mean_points']:+.1f} points [{p['ci95'][0]:+.1f}, {p['ci95'][1]:+.1f}] "
+                         f"over {len(p['seeds'])} seeds (per seed {', '.join(f'{x:+.1f}' for x in p['per_seed_points'])}); "
+                         f"seeds for a {SUMMARY_EFFECT_POINTS:g}-point difference: {need if need is not None else 'n/a'}")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def plot(summary: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(9, 4))
+    ticks, labels = [], []
+    for i, (setting, entry) in enumerate(summary.items()):
+        for j, r in enumerate(MODES):
+            if r not in entry["rows"]:
+                continue
+            x = i * (len(MODES) + 1) + j
+            v = entry["rows"][r]
+            ax.scatter([x] * len(v["success_pct"]), v["success_pct"], color=f"C{j}", zorder=3,
+                       label=r if i == 0 else None)
+            ax.hlines(v["mean"], x - 0.3, x + 0.3, color=f"C{j}")
+            ticks.append(x)
+            labels.append(f"{setting}\n{r.replace('w/ ', '').replace(' Reconstruction', '')}")
+    ax.set_xticks(ticks, labels, fontsize=7)
+    ax.set_ylabel("validation success % (one point per training seed)")
+    ax.set_ylim(0, 102)
+    ax.legend(fontsize=8, loc="lower left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def write_report(cells: list[dict], args: argparse.Namespace) -> None:
+    summary = summarize(cells, args.conditions)
+    args.report.parent.mkdir(parents=True, exist_ok=True)
+    report = {"episodes_per_condition": args.episodes, "validation_seed": VALIDATION_SEED, "budget": args.budget,
+              "conditions": args.conditions,
+              "settings": {s: SETTINGS[s].__dict__ for s in dict.fromkeys(c["setting"] for c in cells)},
+              "cells": cells, "summary": summary}
+    args.report.with_suffix(".json").write_text(json.dumps(report, indent=2))
+    args.report.with_suffix(".md").write_text(markdown(cells, summary, args.conditions, args.episodes) + "\n")
+    plot(summary, args.report.with_suffix(".png"))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.ablation", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
+    ap.add_argument("--rows", nargs="+", default=list(MODES), choices=list(MODES))
+    ap.add_argument("--seeds", nargs="+", type=int, default=[1000, 1001, 1002], help="training seeds")
+    ap.add_argument("--episodes", type=int, default=10, help="validation episodes per condition (seeds from 1000)")
+    ap.add_argument("--conditions", nargs="+", default=list(CONDITIONS), choices=list(CONDITIONS))
+    ap.add_argument("--budget", type=float, default=1.0, help="scales every setting's training steps")
+    ap.add_argument("--quality-demos", type=int, default=10, help="validation demos the reconstruction is scored on")
+    ap.add_argument("--jobs", type=int, default=2, help="steps at once, one thread each")
+    ap.add_argument("--out", type=Path, default=Path("outputs/ablation"))
+    ap.add_argument("--report", type=Path, default=Path("outputs/ablation/ablation"),
+                    help="path stem of the report (.json, .md, .png)")
+    args = ap.parse_args(argv)
+    if args.episodes > VALIDATION_DEMOS * 2:
+        ap.error(f"--episodes {args.episodes}: the validation seeds hold {2 * VALIDATION_DEMOS} episodes")
+    if BASELINE not in args.rows:
+        ap.error(f"--rows must include {BASELINE}: the differences are paired against it")
+    for name in args.settings:
+        s = SETTINGS[name]
+        record_demos(s.data(), REPO_ID, TRAIN_SEED, s.demos, "cycle", log=args.out / f"record_{s.demos}.log")
+    record_demos(VALIDATION_DATA, "local/validation", VALIDATION_SEED, VALIDATION_DEMOS,
+                 log=args.out / "record_validation.log")
+
+    grid = [Cell(s, r, seed) for s in args.settings for seed in args.seeds for r in args.rows]
+    slots = threading.Semaphore(args.jobs)
+    cells, lock, start = [], threading.Lock(), time.perf_counter()
+
+    def one(cell: Cell) -> None:
+        result = run_cell(cell, args, slots)
+        with lock:
+            cells.append(result)
+            write_report(finished_cells(args), args)
+            done, elapsed = len(cells), time.perf_counter() - start
+            eta = elapsed / done * (len(grid) - done)
+            total = sum(sum(v) for v in result["successes"].values())
+            print(f"[{done}/{len(grid)}] {cell.setting} / {cell.row} / seed {cell.seed}: "
+                  f"{total}/{args.episodes * len(args.conditions)} in {result['cell_seconds'] / 60:.0f} min; "
+                  f"{elapsed / 60:.0f} min so far, ETA {eta / 60:.0f} min", flush=True)
+
+    with ThreadPoolExecutor(args.jobs) as pool:
+        for f in [pool.submit(one, cell) for cell in grid]:
+            f.result()
+    everything = finished_cells(args)
+    write_report(everything, args)
+    print(markdown(everything, summarize(everything, args.conditions), args.conditions, args.episodes))
+    print(f"grid: {len(grid)} cells in {(time.perf_counter() - start) / 60:.0f} min")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,207 @@
+"""What the benchmarks share: running a CLI step, a lerobot-eval cell and its Wilson interval, the seed ranges and
+the recorded demo sets, and the checks that a reused training is the one a table says it is.
+
+Seeds: training demos 0-9 (`TRAIN_SEED`), validation demos from 1000 (`VALIDATION_SEED`: two sets of 20, the
+closed-loop validation episodes replay their poses), evaluation episodes from schema.EVAL_SEED_OFFSET (100000).
+Designs are chosen on the validation seeds; evaluation seeds only report.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+from scipy.stats import binomtest
+
+from lerobot_peract3d.schema import DRAWERS
+
+BIN = Path(sys.executable).parent  # lerobot-train, lerobot-eval of this environment
+REPO_ID = "local/open_drawer"
+TRAIN_SEED = 0
+DEMO_AUGMENTATION_EVERY = 10  # PerAct's demo augmentation: every 10th frame besides the keyframes
+TRAIN_DATA = Path("data/open_drawer_keyframes")  # 10 demos with random drawers, as the paper drew them
+VALIDATION_DATA = Path("data/validation_keyframes")
+VALIDATION_SEED = 1000
+VALIDATION_DEMOS = 20
+SECOND_VALIDATION_DATA = Path("data/validation2_keyframes")  # 20 more, for choices made on the first set
+SECOND_VALIDATION_SEED = VALIDATION_SEED + VALIDATION_DEMOS
+
+
+def record_demos(root: Path, repo_id: str, seed: int, episodes: int, drawer: str = "random",
+                 frames: str = "keyframes", log: Path | None = None) -> None:
+    """`conversion.record` of `episodes` open_drawer demos from `seed`, with PerAct's replay frames, unless the
+    dataset is there."""
+    if (root / "meta" / "info.json").is_file():
+        return
+    cmd = [sys.executable, "-m", "conversion.record", "--repo-id", repo_id, "--root", str(root), "--episodes",
+           str(episodes), "--condition", "open_drawer", "--drawer", drawer, "--seed", str(seed),
+           "--frames", frames, "--every", str(DEMO_AUGMENTATION_EVERY)]
+    if log is None:
+        print("$ " + " ".join(cmd), flush=True)
+        subprocess.run(cmd, check=True)
+    else:
+        run(cmd, log)
+
+
+def wilson(successes: int, n: int) -> tuple[float, float]:
+    """Wilson score 95% interval for a binomial proportion, in percent (scipy's)."""
+    if n == 0:
+        return 0.0, 100.0
+    ci = binomtest(successes, n).proportion_ci(confidence_level=0.95, method="wilson")
+    return 100 * float(ci.low), 100 * float(ci.high)
+
+
+def run(cmd: list[str], log: Path, threads: int | None = None, slots: threading.Semaphore | None = None) -> None:
+    """Run one CLI step, its output in `log`; fail loudly with the log's tail. With `slots`, the step waits for
+    one (a core), so that steps started from several threads never run more processes than there are slots."""
+    log.parent.mkdir(parents=True, exist_ok=True)
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    if threads is not None:
+        env["OMP_NUM_THREADS"] = str(threads)
+    with slots or contextlib.nullcontext(), open(log, "w") as f:
+        print(f"$ {' '.join(cmd)}", flush=True)
+        rc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=env).returncode
+    if rc:
+        raise RuntimeError(f"{cmd[0]} failed (exit {rc}); last lines of {log}:\n" + "".join(open(log).readlines()[-30:]))
+
+
+def evaluate(checkpoint: Path, condition: str, episodes: int, out: Path, seed: int, seed_offset: int | None = None,
+             threads: int | None = None, policy_args: tuple[str, ...] = (),
+             slots: threading.Semaphore | None = None) -> list[bool]:
+    """Per-episode successes of one lerobot-eval run (reused if it already ran with the same policy_args);
+    policy_args ("KEY=VALUE") override the checkpoint's policy config, as `--policy.KEY=VALUE`."""
+    info = out / "eval_info.json"
+    args_file = out / "policy_args.json"
+    if info.is_file():
+        ran_with = json.loads(args_file.read_text()) if args_file.is_file() else []
+        if ran_with != list(policy_args):
+            raise RuntimeError(f"{out} holds a run with policy args {ran_with}, not {list(policy_args)}: "
+                               "remove it or pass another output folder")
+    else:
+        cmd = [str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--env.type=robosuite_drawer",
+               f"--env.task={condition}", f"--eval.n_episodes={episodes}", "--eval.batch_size=1",
+               "--policy.device=cpu", f"--seed={seed}", f"--output_dir={out}"]
+        if seed_offset is not None:
+            cmd.append(f"--env.seed_offset={seed_offset}")
+        cmd += [f"--policy.{a}" for a in policy_args]
+        run(cmd, out.with_suffix(".log"), threads, slots)
+        args_file.write_text(json.dumps(list(policy_args)))
+    metrics = json.loads(info.read_text())["per_task"][0]["metrics"]
+    return [bool(s) for s in metrics["successes"]]
+
+
+def per_drawer(successes: dict[str, list[bool]], first_seed: int) -> dict[str, dict]:
+    """Successes per target drawer, pooled over the conditions; episode i of a condition has seed
+    first_seed + i, and that seed draws its drawer. Table I's failures gather on one drawer, which a condition's
+    own 25 episodes (4 to 12 of each drawer on the eval seeds) show too faintly."""
+    from lerobot_peract3d.sim.world import draw_episode
+
+    pooled: dict[str, list[bool]] = {}
+    for condition, ok in successes.items():
+        for i, s in enumerate(ok):
+            pooled.setdefault(draw_episode(first_seed + i, condition).drawer, []).append(bool(s))
+    return {d: {"successes": sum(pooled[d]), "episodes": len(pooled[d])} for d in DRAWERS if d in pooled}
+
+
+def drawer_table(results: dict) -> str:
+    """Markdown: one row per results entry, successes per target drawer (its "per_drawer")."""
+    lines = ["| model | " + " | ".join(DRAWERS) + " |", "|" + "---|" * (len(DRAWERS) + 1)]
+    for row, r in results.items():
+        cells = [f"{v['successes']}/{v['episodes']}" if (v := r["per_drawer"].get(d)) else "-" for d in DRAWERS]
+        lines.append(f"| {row} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+FILLED_AT_TRAINING = ("input_features", "output_features")  # policy fields lerobot-train sets from the dataset
+FILLED_FROM_DATASET = ("cameras", "scene_bounds", "depth_unit")  # None in a recipe: the policy reads the dataset's
+
+
+def training_recipe(config_path: str, data: Path, train_args: list[str]):
+    """The TrainPipelineConfig lerobot-train builds from a row's file, `--data` and `--train-arg`, parsed by the same
+    draccus parser, so a bad KEY=VALUE is refused before anything runs."""
+    import draccus
+    from lerobot.configs.train import TrainPipelineConfig
+
+    import lerobot_peract3d.configuration_peract3d  # noqa: F401  (registers the "peract3d" policy type)
+
+    with draccus.config_type("json"):
+        return draccus.parse(TrainPipelineConfig, config_path,
+                             args=[f"--dataset.root={data}"] + [f"--policy.{a}" for a in train_args])
+
+
+def check_trained_with(checkpoint: Path, recipe) -> None:
+    """A reused training must have been run with the row's recipe (every policy field, and the demos), or the row
+    is not what the table says: a run of an older recipe is refused. A field the saved config lacks (code older
+    than the field) counts as its default, which is what loading that checkpoint gives it. Scene bounds, cameras
+    and depth unit left None in the recipe are the dataset's, which the saved config holds."""
+    import draccus
+
+    model = checkpoint / "pretrained_model"
+    saved = json.loads((model / "config.json").read_text())
+    defaults = draccus.encode(type(recipe.policy)())
+    expected = {k: v for k, v in draccus.encode(recipe.policy).items()
+                if k not in FILLED_AT_TRAINING and not (k in FILLED_FROM_DATASET and v is None)}
+    other = {k: saved.get(k, "<missing>") for k, v in expected.items()
+             if saved.get(k, defaults.get(k, "<missing>")) != v}
+    if other:
+        raise RuntimeError(f"{model / 'config.json'} was trained with {other}, not this run's "
+                           f"{ {k: expected[k] for k in other} }: remove its run or pass another --out")
+    trained_on = json.loads((model / "train_config.json").read_text())["dataset"]["root"]
+    if Path(trained_on) != Path(recipe.dataset.root):
+        raise RuntimeError(f"{model / 'train_config.json'} was trained on {trained_on}, not --data "
+                           f"{recipe.dataset.root}: remove its run or pass another --out")
+
+
+def check_demo_drawers(data: Path, drawer: str) -> None:
+    """The recorded demos' drawers must be the ones `--drawer` gives their seeds: a dataset recorded another way
+    would train every row on other demos than the command says."""
+    from conversion.reader import recorded_drawers
+    from lerobot_peract3d.sim.world import draw_episode
+
+    other = {s: d for s, d in recorded_drawers(data).items() if d != draw_episode(s, drawer=drawer).drawer}
+    if other:
+        raise RuntimeError(f"{data} holds demos whose drawers are not --drawer {drawer}'s (seed: drawer {other}): "
+                           "remove it, or pass the --drawer it was recorded with")
+
+
+def keyframe_rows(ds) -> list[tuple[int, int]]:
+    """(dataset index, keyframe step) of every row evaluation would observe: an episode's first frame and its
+    keyframes except the last (whose next keyframe is itself)."""
+    cols = ds.hf_dataset.select_columns(["episode_index", "frame_index", "keyframe.is_keyframe",
+                                         "keyframe.next_index"]).with_format("numpy")[:]
+    ep = np.asarray(cols["episode_index"]).ravel()
+    frame = np.asarray(cols["frame_index"]).ravel()
+    is_kf = np.asarray(cols["keyframe.is_keyframe"]).ravel()
+    nxt = np.asarray(cols["keyframe.next_index"]).ravel()
+    out, step = [], {}
+    for i in range(len(ep)):
+        row_in_episode = i - int(np.argmax(ep == ep[i]))
+        if (frame[i] == 0 or is_kf[i]) and nxt[i] != row_in_episode:
+            step[ep[i]] = step.get(ep[i], -1) + 1
+            out.append((i, step[ep[i]]))
+    return out
+
+
+def load_rows(ds, indices: list[int]) -> list[dict]:
+    return [ds[i] for i in indices]
+
+
+def load_policy(checkpoint: Path, policy_args: tuple[str, ...] = ()):
+    """A saved policy with `policy_args` ("KEY=VALUE") overriding its config, parsed as lerobot-eval parses
+    `--policy.KEY=VALUE`, so an offline score and a closed-loop one can run the same setting."""
+    import draccus
+    from lerobot.configs.policies import PreTrainedConfig
+
+    from lerobot_peract3d.modeling_peract3d import PerAct3DPolicy
+
+    try:
+        config = PreTrainedConfig.from_pretrained(checkpoint, cli_overrides=[f"--{a}" for a in policy_args])
+    except draccus.utils.ParsingError as e:  # its message hides the config's own error
+        raise ValueError(f"policy args {list(policy_args)} for {checkpoint}: {e.__cause__ or e}") from e
+    return PerAct3DPolicy.from_pretrained(checkpoint, config=config)
