@@ -7,8 +7,9 @@ A cell is one real `lerobot-train` of a row's `configs/` file with the setting's
 then `lerobot-eval` of its last checkpoint on every condition, on the validation seeds (`--episodes` from 1000,
 `--env.seed_offset=0`: never the evaluation seeds), then `benchmarks.reconstruction_quality` on the validation
 demos. Every step runs on one thread, `--jobs` at once; finished steps are reused (a reused training must hold the
-cell's recipe: table1's check). After each cell the report is rewritten (`--report`.json / .md / .png), so an
-interrupted grid keeps what it finished; a progress line per cell gives the time it took and an ETA.
+cell's recipe: table1's check). After each cell the report is rewritten (`--report`.json / .md / .png) from every
+finished cell under `--out`, so an interrupted grid keeps what it finished and several processes can share `--out`
+on disjoint cells; a progress line per cell gives the time it took and an ETA.
 
 The report: success per cell and condition; per setting, each row's mean and range over seeds; the paired
 difference of each reconstruction row against PerAct (same training seeds, same episode seeds) with a 95%
@@ -312,7 +313,8 @@ def main(argv=None) -> int:
     record_demos(VALIDATION_DATA, "local/validation", VALIDATION_SEED, VALIDATION_DEMOS,
                  log=args.out / "record_validation.log")
 
-    grid = [Cell(s, r, seed) for s in args.settings for seed in args.seeds for r in args.rows]
+    # seed-major: an interrupted grid holds whole seeds of every setting, each row paired with PerAct
+    grid = [Cell(s, r, seed) for seed in args.seeds for s in args.settings for r in args.rows]
     slots = threading.Semaphore(args.jobs)
     cells, lock, start = [], threading.Lock(), time.perf_counter()
 
