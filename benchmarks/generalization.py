@@ -1,18 +1,18 @@
 """Does the policy generalize to new cabinet poses? An offline measurement, no closed-loop evaluation.
 
-    python -m benchmarks.generalization                      # local vs query decoder, side by side
-    python -m benchmarks.generalization --steps 400 --decoders local
+    python -m benchmarks.generalization                      # the recipe
+    python -m benchmarks.generalization --variant wide='{"local_channels": 32}' --variants recipe wide
 
 1. records, unless they are there, the 10 training demos (seeds 0-9, table1's dataset) and 20 validation demos
    (seeds from 1000: neither training seeds nor the evaluation seeds, which start at 100000);
-2. trains one policy per decoder on the training demos with a Table I config's recipe (augmentation, masking,
+2. trains one policy per variant (a set of policy fields over the recipe) on the training demos with a Table I config's recipe (augmentation, masking,
    lr schedule), each in its own process on one thread (both run at once on a 2-core machine);
 3. every `--eval-every` steps scores the keyframe rows of both sets, i.e. the observations evaluation sees (the
    first frame and the settled arm at each keyframe), against the next keyframe: translation error (cm),
    rotation error (deg, up to the gripper's half-turn symmetry), gripper accuracy, and the distance of each
    predicted position to the nearest *training* target of the same keyframe step. A policy that memorizes
    lands near training targets (small distance) far from the validation targets (large error).
-Prints the learning curves and the final per-keyframe table of every decoder, side by side; writes JSON.
+Prints the learning curves and the final per-keyframe table of every variant, side by side; writes JSON.
 """
 
 from __future__ import annotations
@@ -104,7 +104,7 @@ def score_checkpoint(checkpoint: Path, out: Path | None, train_data: Path = TRAI
 
 
 def train_one(args: argparse.Namespace) -> int:
-    """The worker: train one decoder, score on the way, write JSON."""
+    """The worker: train one variant, score on the way, write JSON."""
     import torch
 
     from conversion.reader import open_dataset
@@ -127,7 +127,7 @@ def train_one(args: argparse.Namespace) -> int:
     val_ds = open_dataset("local/validation", VALIDATION_DATA)
     t0 = time.perf_counter()
     train_rows, train_kf, val_rows, val_steps, train_targets = scoring_sets(train_ds, val_ds)
-    print(f"[{args.decoder}] loaded {len(train_rows)} training rows, {len(val_rows)} validation keyframe rows "
+    print(f"[{args.variant_name}] loaded {len(train_rows)} training rows, {len(val_rows)} validation keyframe rows "
           f"({time.perf_counter() - t0:.0f} s)", flush=True)
 
     def evaluate(step: int) -> dict:
@@ -135,7 +135,7 @@ def train_one(args: argparse.Namespace) -> int:
         va = score(policy, val_rows, val_steps, train_targets)
         res = {"step": step, "train": summarize(tr), "validation": summarize(va)}
         pg_t, pg_v = res["train"]["per_step"]["pregrasp"], res["validation"]["per_step"]["pregrasp"]
-        print(f"[{args.decoder}] step {step}: pre-grasp median error train {pg_t['position_cm_median']:.1f} cm, "
+        print(f"[{args.variant_name}] step {step}: pre-grasp median error train {pg_t['position_cm_median']:.1f} cm, "
               f"validation {pg_v['position_cm_median']:.1f} cm (to nearest training target "
               f"{pg_v['to_training_cm_median']:.1f} cm); all keyframes validation "
               f"{res['validation']['all']['position_cm_median']:.1f} cm, "
@@ -160,7 +160,7 @@ def train_one(args: argparse.Namespace) -> int:
             res["loss"] = float(loss)
             res["translation_loss"] = info["translation"]
             curve.append(res)
-    result = {"decoder": args.decoder, "fields": args.variant_fields, "config": args.config, "override": args.override, "steps": args.steps,
+    result = {"variant": args.variant_name, "fields": args.variant_fields, "config": args.config, "override": args.override, "steps": args.steps,
               "seconds_per_step_median": float(np.median(step_times)), "curve": curve,
               "parameters": sum(p.numel() for p in policy.parameters())}
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
@@ -171,7 +171,7 @@ def train_one(args: argparse.Namespace) -> int:
 def report(results: list[dict]) -> str:
     lines = ["Learning curves (validation pre-grasp median error, cm; training in brackets):", ""]
     steps = sorted({c["step"] for r in results for c in r["curve"]})
-    lines.append("| step | " + " | ".join(r["decoder"] for r in results) + " |")
+    lines.append("| step | " + " | ".join(r["variant"] for r in results) + " |")
     lines.append("|---|" + "---|" * len(results))
     for s in steps:
         cells = []
@@ -182,28 +182,28 @@ def report(results: list[dict]) -> str:
                          f"({c['train']['per_step']['pregrasp']['position_cm_median']:.1f})")
         lines.append(f"| {s} | " + " | ".join(cells) + " |")
     lines += ["", "Final, per keyframe step (validation demos; training demos' median error in brackets):", "",
-              "| decoder | step | n | position cm median (train) | within 2 cm | rotation deg median | gripper acc "
+              "| variant | step | n | position cm median (train) | within 2 cm | rotation deg median | gripper acc "
               "| to nearest training target cm |", "|---|---|---|---|---|---|---|---|"]
     for r in results:
         last = r["curve"][-1]
         for name, v in [*last["validation"]["per_step"].items(), ("all", last["validation"]["all"])]:
             t = last["train"]["per_step"].get(name, last["train"]["all"] if name == "all" else None)
-            lines.append(f"| {r['decoder']} | {name} | {v['n']} | {v['position_cm_median']:.1f} "
+            lines.append(f"| {r['variant']} | {name} | {v['n']} | {v['position_cm_median']:.1f} "
                          f"({t['position_cm_median']:.1f}) | {100 * v['within_2cm']:.0f}% | "
                          f"{v['rotation_deg_median']:.1f} | {v['gripper_accuracy']:.2f} | "
                          f"{v['to_training_cm_median']:.1f} |")
     lines += ["", "Seconds per training step (batch %s, 1 thread, median): " % results[0].get("batch_size", 8)
-              + ", ".join(f"{r['decoder']} {r['seconds_per_step_median']:.2f}" for r in results)]
+              + ", ".join(f"{r['variant']} {r['seconds_per_step_median']:.2f}" for r in results)]
     return "\n".join(lines)
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.generalization", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--decoders", nargs="+", default=["query", "local"],
-                    help="variants to train: 'query', 'local' or a name given with --variant")
+    ap.add_argument("--variants", nargs="+", default=["recipe"],
+                    help="variants to train: 'recipe' (the config as it is) or names given with --variant")
     ap.add_argument("--variant", action="append", default=[], metavar="NAME=JSON",
-                    help='a named set of policy fields, e.g. local5=\'{"decoder": "local", "local_skip_radius": 2}\'')
+                    help='a named set of policy fields, e.g. skip1=\'{"local_skip_radius": 1}\'')
     ap.add_argument("--config", default="configs/masked_reconstruction.json", help="the recipe to train with")
     ap.add_argument("--override", default=None, help="JSON of policy fields to override, e.g. '{\"augment\": false}'")
     ap.add_argument("--steps", type=int, default=1000)
@@ -211,7 +211,7 @@ def main(argv=None) -> int:
     ap.add_argument("--batch-size", type=int, default=8)
     ap.add_argument("--seed", type=int, default=1000)
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--jobs", type=int, default=2, help="decoders trained at once (one process each)")
+    ap.add_argument("--jobs", type=int, default=2, help="variants trained at once (one process each)")
     ap.add_argument("--out", type=Path, default=Path("outputs/generalization"))
     ap.add_argument("--checkpoint", type=Path, default=None,
                     help="only score this pretrained_model folder on the validation demos (JSON to --json)")
@@ -222,11 +222,11 @@ def main(argv=None) -> int:
                     help="the training demos (recorded with seeds 0-9 if missing, --drawer random)")
     ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
-    variants = {"query": {"decoder": "query"}, "local": {"decoder": "local"}}
+    variants = {"recipe": {}}
     for v in args.variant:
         name, _, fields = v.partition("=")
         variants[name] = json.loads(fields)
-    unknown = [d for d in args.decoders + ([args.worker] if args.worker else []) if d not in variants]
+    unknown = [d for d in args.variants + ([args.worker] if args.worker else []) if d not in variants]
     if unknown:
         ap.error(f"unknown variants {unknown}: define them with --variant NAME=JSON")
     if args.policy_arg and not args.checkpoint:
@@ -235,14 +235,14 @@ def main(argv=None) -> int:
         score_checkpoint(args.checkpoint, args.json, args.train_data, tuple(args.policy_arg))
         return 0
     if args.worker:
-        args.decoder, args.json = args.worker, str(args.out / f"{args.worker}.json")
+        args.variant_name, args.json = args.worker, str(args.out / f"{args.worker}.json")
         args.variant_fields = variants[args.worker]
         return train_one(args)
 
     record_demos(args.train_data, "local/open_drawer", 0, 10)
     record_demos(VALIDATION_DATA, "local/validation", VALIDATION_SEED, VALIDATION_DEMOS)
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": str(args.threads)}
-    procs, pending = [], list(args.decoders)
+    procs, pending = [], list(args.variants)
     while pending or procs:
         while pending and len(procs) < args.jobs:
             d = pending.pop(0)
@@ -257,7 +257,7 @@ def main(argv=None) -> int:
         if p.wait():
             raise RuntimeError(f"the {d} worker failed (exit {p.returncode})")
         procs.pop(0)
-    results = [json.loads((args.out / f"{d}.json").read_text()) for d in args.decoders]
+    results = [json.loads((args.out / f"{d}.json").read_text()) for d in args.variants]
     text = report(results)
     print("\n" + text)
     (args.out / "generalization.md").write_text(text + "\n")

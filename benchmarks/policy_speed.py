@@ -99,7 +99,7 @@ def _ours(args, queue) -> None:
     batch, single, t_data, source = _batches(args, n_batches=10)
     rss_imports = _rss_mb()
     torch.manual_seed(0)
-    policy = PerAct3DPolicy(PerAct3DConfig(device="cpu", reconstruction=args.reconstruction, decoder=args.decoder,
+    policy = PerAct3DPolicy(PerAct3DConfig(device="cpu", reconstruction=args.reconstruction,
                                            inference_shifts=args.inference_shifts,
                                            translation_window_cm=args.translation_window_cm))
     opt = policy.config.get_optimizer_preset().build(policy.get_optim_params())  # what lerobot-train builds
@@ -204,7 +204,6 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--reconstruction", default="masked", choices=["none", "full", "masked"])
-    ap.add_argument("--decoder", default="local", choices=["local", "query"], help="peract3d's translation decoder")
     ap.add_argument("--inference-shifts", type=int, default=1, help="select_action's shifted copies (1, 3 or 5)")
     ap.add_argument("--translation-window-cm", type=float, default=0.0,
                     help="select_action's translation window (0: the argmax voxel)")
@@ -223,7 +222,7 @@ def main() -> None:
     b = args.batch
     print(f"== peract3d vs dense PerAct-style baseline: {ours['threads']} torch thread(s), inputs: {ours['source']}")
     print(f"   peract3d: {ours['params'] / 1e6:.2f} M params, 100^3 grid, reconstruction {args.reconstruction}, "
-          f"{args.decoder} decoder, inference_shifts {args.inference_shifts}, translation_window_cm "
+          f"inference_shifts {args.inference_shifts}, translation_window_cm "
           f"{args.translation_window_cm:g}; "
           + ("dense baseline skipped" if dense is None else
              f"dense: {dense['params'] / 1e6:.2f} M params, {args.dense_grid}^3 grid, action losses only"))

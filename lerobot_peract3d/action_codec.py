@@ -61,7 +61,7 @@ class ActionCodec:
         bad = ~torch.isfinite(action).all(-1)
         if bad.any():
             raise ValueError(f"action has NaN/inf values in rows {bad.nonzero().flatten().tolist()}")
-        norm = action[:, 3:7].norm(dim=-1)
+        norm = action[:, schema.ACTION_SLICES["quaternion"]].norm(dim=-1)
         bad = (norm - 1).abs() > schema.QUAT_NORM_TOLERANCE
         if bad.any():
             raise ValueError(f"action quaternion (qx, qy, qz, qw) is not unit length in rows "
@@ -81,15 +81,15 @@ class ActionCodec:
         lo, res = self.grid_origin_and_voxel(dev)
         voxel = torch.floor((action[:, :3].double() - lo) / res).long().clamp_(0, self.grid - 1)  # (B, 3)
         flat = (voxel[:, 0] * self.grid + voxel[:, 1]) * self.grid + voxel[:, 2]
-        quat = normalize_quaternion(action[:, 3:7].detach().double().cpu().numpy())
+        quat = normalize_quaternion(action[:, schema.ACTION_SLICES["quaternion"]].detach().double().cpu().numpy())
         rot = canonical_grasp(Rotation.from_quat(quat))  # the gripper's half-turn symmetry: one branch
         euler = rot.as_euler("xyz", degrees=True) % 360.0  # (B, 3) in [0, 360)
         bins = np.round(euler / self.resolution_deg).astype(np.int64) % self.num_rotation_bins
         return ActionTargets(
             voxel=voxel, flat_index=flat,
             rotation=torch.from_numpy(bins).to(dev),
-            gripper=(action[:, 7] > 0.5).long(),
-            collision=(action[:, 8] > 0.5).long(),
+            gripper=(action[:, schema.ACTION_SLICES["gripper_open"]] > 0.5).long(),
+            collision=(action[:, schema.ACTION_SLICES["ignore_collision"]] > 0.5).long(),
         )
 
     def voxel_centre(self, voxel: Tensor) -> Tensor:

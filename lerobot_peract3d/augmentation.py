@@ -25,7 +25,8 @@ import torch
 from torch import Tensor
 
 from lerobot_peract3d.geometry import quat_multiply, yaw_matrix, yaw_quaternion
-from lerobot_peract3d.observation import FINGER_SCALE, PROPRIO_FINGERS, PROPRIO_GRIPPER_OPEN
+from lerobot_peract3d.observation import FINGER_SCALE
+from lerobot_peract3d.schema import ACTION_SLICES, PROPRIO_SLICES
 from lerobot_peract3d.schema import FINGER_TRAVEL_M
 
 
@@ -54,7 +55,7 @@ def se3_augment(points: Tensor, action: Tensor, bounds, params: AugmentationPara
                 generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
     """points (B, N, 3), action (B, 9) -> augmented copies (the inputs are not modified)."""
     b, dev, tries = points.shape[0], points.device, max(1, params.max_tries)
-    pos, quat = action[:, :3], action[:, 3:7]
+    pos, quat = action[:, ACTION_SLICES["position"]], action[:, ACTION_SLICES["quaternion"]]
     t = (torch.rand(b, tries, 3, generator=generator, device=dev) * 2 - 1) * params.translation_m  # (B, T, 3)
     n_steps = int(round(params.yaw_deg / params.yaw_step_deg)) if params.yaw_step_deg > 0 else 0
     k = torch.randint(-n_steps, n_steps + 1, (b, tries), generator=generator, device=dev)  # (B, T)
@@ -72,8 +73,8 @@ def se3_augment(points: Tensor, action: Tensor, bounds, params: AugmentationPara
     centre = pos[:, None, :]  # (B, 1, 3)
     new_points = (points - centre) @ rot.transpose(1, 2) + centre + t_sel[:, None]  # (B, N, 3)
     new_action = action.clone()
-    new_action[:, :3] = pos + t_sel
-    new_action[:, 3:7] = quat_multiply(yaw_quaternion(yaw_sel), quat)
+    new_action[:, ACTION_SLICES["position"]] = pos + t_sel
+    new_action[:, ACTION_SLICES["quaternion"]] = quat_multiply(yaw_quaternion(yaw_sel), quat)
     return new_points, new_action
 
 
@@ -113,10 +114,10 @@ def finger_augment(proprio: Tensor, params: AugmentationParams, generator: torch
     in [0, travel], right in [-travel, 0]) are moved by +-delta, delta ~ U(-finger_m, finger_m) m per sample."""
     b, dev = proprio.shape[0], proprio.device
     delta = (torch.rand(b, generator=generator, device=dev, dtype=proprio.dtype) * 2 - 1) * params.finger_m  # (B,)
-    delta = delta * (proprio[:, PROPRIO_GRIPPER_OPEN] < 0.5) * FINGER_SCALE  # open grippers keep theirs
+    delta = delta * (proprio[:, PROPRIO_SLICES['gripper_open']] < 0.5) * FINGER_SCALE  # open grippers keep theirs
     travel = FINGER_TRAVEL_M * FINGER_SCALE
     out = proprio.clone()
-    left, right = PROPRIO_FINGERS.start, PROPRIO_FINGERS.start + 1
+    left, right = PROPRIO_SLICES["fingers"].start, PROPRIO_SLICES["fingers"].start + 1
     out[:, left] = (proprio[:, left] + delta).clamp(0.0, travel)
     out[:, right] = (proprio[:, right] - delta).clamp(-travel, 0.0)
     return out

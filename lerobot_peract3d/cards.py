@@ -73,7 +73,7 @@ def model_card_section(config, repo_id: str | None) -> str:
     return "\n".join([
         "", "## peract3d", "",
         f"A PerAct-style voxel policy ({config.voxel_size}^3 grid, {config.patch_size}^3 patches, "
-        f"{config.num_latents} x {config.latent_dim} latents, {config.decoder} translation decoder) trained with "
+        f"{config.num_latents} x {config.latent_dim} latents, local translation decoder) trained with "
         f"reconstruction=`{config.reconstruction}`, after *{PAPER_TITLE}*.", "",
         f"The paper's Table I row for this configuration ({row}, success % on RLBench's open drawer):", "",
         "| " + " | ".join(schema.CONDITIONS) + " |", "|" + "---|" * len(schema.CONDITIONS), f"| {cells} |", "",

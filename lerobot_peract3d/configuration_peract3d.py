@@ -64,8 +64,6 @@ class PerAct3DConfig(PreTrainedConfig):
         input_dropout, attn_dropout: PerAct's 0.1 each.
         rotation_resolution_deg: euler bin width, degrees (PerAct: 5, so 72 bins per axis).
         text_vocab_size, text_max_len: the hashed-word instruction encoder (text.py).
-        decoder: translation decoder, "local" (3D conv U-Net over the patch grid, shared weights) or "query"
-            (linear in each patch's decoded query; kept to measure against: it memorizes training poses).
         local_channels: conv channels at the patch grid (5 cm cells).
         local_coarse_channels: conv channels at half that resolution (10 cm cells).
         local_hidden_dim: width of the local feature at a patch (offsets; rotation, gripper, collision).
@@ -140,9 +138,7 @@ class PerAct3DConfig(PreTrainedConfig):
     rotation_resolution_deg: float = 5.0
     text_vocab_size: int = 4096
     text_max_len: int = 16
-    # translation decoder: "local" (a FiLM-conditioned 3D conv U-Net over the patch grid, weights shared over
-    # positions) or "query" (linear in the decoded patch query, with a learned per-patch position: memorizes)
-    decoder: str = "local"
+    # the translation decoder: a FiLM-conditioned 3D conv U-Net over the patch grid, weights shared over positions
     local_channels: int = 16  # conv channels at the patch grid (20^3, 5 cm cells)
     local_coarse_channels: int = 32  # conv channels at half that resolution (10^3, 10 cm cells)
     local_hidden_dim: int = 64  # the local feature at a patch (offsets, rotation/gripper/collision)
@@ -206,8 +202,6 @@ class PerAct3DConfig(PreTrainedConfig):
             raise ValueError(f"depth_unit must be one of {tuple(schema.DEPTH_UNITS)}; got {self.depth_unit!r}")
         if self.cameras is not None and not self.cameras:
             raise ValueError("cameras is empty: name at least one camera, or leave it None to fuse every camera")
-        if self.decoder not in ("local", "query"):
-            raise ValueError(f"decoder must be 'local' or 'query'; got {self.decoder!r}")
         if self.inference_patches < 1:
             raise ValueError(f"inference_patches must be at least 1; got {self.inference_patches}")
         if self.inference_shifts not in INFERENCE_SHIFTS:

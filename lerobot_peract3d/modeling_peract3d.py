@@ -26,11 +26,9 @@ from lerobot_peract3d.augmentation import AugmentationParams, color_augment, fin
 from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
 from lerobot_peract3d.losses import action_losses, occupancy_loss, rgb_loss, translation_loss
 from lerobot_peract3d.masking import random_patch_mask
-from lerobot_peract3d.network import NetworkConfig, PerAct3DNetwork
+from lerobot_peract3d.network import NetworkConfig, NetworkInput, PerAct3DNetwork
 from lerobot_peract3d.observation import batch_to_points
-from lerobot_peract3d.voxelizer import (
-    STORED_FEATURES, Voxelizer, VoxelBatch, patch_major_to_ijk, raster_to_patch_major,
-)
+from lerobot_peract3d.voxelizer import Voxelizer, VoxelBatch, patch_major_to_ijk, raster_to_patch_major
 
 @dataclass
 class Reconstruction:
@@ -88,7 +86,8 @@ class PerAct3DPolicy(PreTrainedPolicy):
         if missing or unexpected:
             raise ValueError(f"{model_file} does not match its config.json: {len(missing)} weights missing "
                              f"{missing[:5]}, {len(unexpected)} unexpected {unexpected[:5]}; the config's sizes "
-                             f"(e.g. self_attn_layers, decoder) must be those the checkpoint was trained with")
+                             f"(e.g. self_attn_layers) must be those the checkpoint was trained with; a checkpoint "
+                             f"with a `decoder` field: python -m lerobot_peract3d.upgrade_checkpoint")
         return model
 
     def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None):
@@ -112,58 +111,39 @@ class PerAct3DPolicy(PreTrainedPolicy):
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
-        """(B, 9) next keyframe action: argmax of every head; translation = centre of the best voxel, or with
-        translation_window_cm > 0 the mean of log p(voxel) within that radius of it (`_translation`).
+        """(B, 9) next keyframe action (`_decode`).
 
         With inference_shifts K > 1 the K copies of the scene run as one batch: a sub-patch shift changes which
         patch and offset a point falls in, so the copies err differently, and their median translation drops
         a copy's outlier (measured on the validation demos: docs/results/inference_shifts.md)."""
         points, colors, valid, proprio, tasks = self._observation(batch)
-        k, b = self.config.inference_shifts, points.shape[0]
+        k = self.config.inference_shifts
         shifts = self._view_shifts().to(points)  # (K, 3) metres; K = 1: no shift
         if k > 1:  # the copies as one batch, copy-major: (K * B, ...)
             points = (points[None] + shifts[:, None, None]).flatten(0, 1)  # (K * B, N, 3)
             colors, valid, proprio, tasks = colors.repeat(k, 1, 1), valid.repeat(k, 1), proprio.repeat(k, 1), tasks * k
         out = self._run_network(self.voxelizer(points, colors, valid), None, proprio, tasks, offset_patch=None,
                                 recon=False, top_patches=self.config.inference_patches)
-        xyz = (self._translation(out).view(k, b, 3) - shifts[:, None]).median(0).values  # (B, 3)
-
-        def vote(logits: Tensor) -> Tensor:  # (K * B, ..., n) -> (B, ...) argmax of the summed log-probabilities
-            return logits.log_softmax(-1).view(k, b, *logits.shape[1:]).sum(0).argmax(-1)
-
-        ijk = patch_major_to_ijk(out.best_voxel()[:b], self.config.voxel_size, self.config.patch_size)  # (B, 3)
-        action = self.codec.decode(ijk, vote(out.rotation), vote(out.gripper), vote(out.collision))
-        lo, hi = torch.tensor(self.config.scene_bounds, device=xyz.device).view(2, 3)
-        action[:, :3] = torch.minimum(torch.maximum(xyz, lo), hi)  # a border voxel shifted back stays inside
-        return action
+        return self._decode(out, shifts)
 
     @torch.no_grad()
     def reconstruct(self, batch: dict[str, Tensor], hidden: Tensor | None = None) -> Reconstruction:
         """Decode every patch of the grid: occupancy and RGB of all G^3 voxels (the paper's Fig. 2) and the
         translation distribution. hidden (B, P^3) bool hides those patches from the encoder (masked
-        reconstruction); None shows every occupied patch, as select_action does (same action then).
+        reconstruction); None shows every occupied patch, as select_action's first copy sees the scene.
         Call it in eval mode (dropout stays active in train mode). Costs ~G^3 x 4 floats per sample."""
         cfg = self.config
         points, colors, valid, proprio, tasks = self._observation(batch)
         vox = self.voxelizer(points, colors, valid)
         b, n, p3 = vox.batch_size, vox.num_patches, cfg.patch_size**3
-        dev = points.device
         if hidden is not None and hidden.shape != (b, n):
             raise ValueError(f"hidden must be (B={b}, P^3={n}) bool; got {tuple(hidden.shape)}")
-        # one row per patch (empty ones too), in the same (sample, patch) order as the voxelizer's rows
-        feats = torch.zeros(b * n, p3, STORED_FEATURES, device=dev, dtype=vox.patch_features.dtype)
-        feats[vox.patch_sample * n + vox.patch_id] = vox.patch_features
-        sample = torch.arange(b, device=dev).repeat_interleave(n)
-        pid = torch.arange(n, device=dev).repeat(b)
-        visible = vox.patch_occupied.flatten()
-        if hidden is not None:
-            visible = visible & ~hidden.to(dev).flatten()
-        out = self.model(feats, sample, pid, visible, hidden, proprio, tasks, offset_patch=None, occupancy=True,
-                         recon_rows=torch.arange(b * n, device=dev))
+        hidden = None if hidden is None else hidden.to(points.device)
+        out = self._run_network(vox.with_every_patch(), hidden, proprio, tasks, offset_patch=None, recon=True)
         occ = torch.sigmoid(out.occupancy_patch).reshape(b * n, 1) * torch.sigmoid(out.occupancy_voxel)
         return Reconstruction(voxels=vox, hidden=hidden, occupancy=occ.reshape(b, n * p3),
                               rgb=out.rgb.reshape(b, n * p3, 3), translation_log_probs=out.translation_log_probs(),
-                              action=self._decode(out))
+                              action=self._decode(out, torch.zeros(1, 3, device=points.device)))
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
         cfg = self.config
@@ -187,29 +167,28 @@ class PerAct3DPolicy(PreTrainedPolicy):
         if self.training and cfg.reconstruction == "masked":
             hidden = random_patch_mask(vox.batch_size, vox.num_patches, cfg.mask_ratio, cfg.mask_sample_fraction,
                                        device=points.device)
-        tg = self.codec.encode(action)
+        target = self.codec.encode(action)
         p3 = cfg.patch_size**3
-        target_id = raster_to_patch_major(tg.voxel, vox.grid, vox.patch)  # (B,) patch-major voxel ids
+        target_id = raster_to_patch_major(target.voxel, vox.grid, vox.patch)  # (B,) patch-major voxel ids
         target_patch, target_offset = target_id // p3, target_id % p3
         recon = cfg.reconstruction != "none"
         out = self._run_network(vox, hidden, proprio, tasks, offset_patch=target_patch, recon=recon)
 
         # the samples the action losses average over: all, or the unmasked ones (mask_scope "reconstruction")
-        def pick(t: Tensor) -> Tensor:
-            return t
-
-        scale = 1.0
+        kept, scale = None, 1.0
         if hidden is not None and cfg.mask_scope == "reconstruction":
             unmasked = ~hidden.any(-1)  # (B,)
             if unmasked.any():
-                def pick(t: Tensor) -> Tensor:
-                    return t[unmasked]
+                kept = unmasked
             else:  # every sample masked (batch 1): the action losses are an exact 0 with a graph
                 scale = 0.0
+
+        def pick(t: Tensor) -> Tensor:
+            return t if kept is None else t[kept]
         terms = {"translation": translation_loss(pick(out.translation_patch), pick(out.translation_offset),
                                                  pick(target_patch), pick(target_offset))}
-        terms.update(action_losses(pick(out.rotation), pick(out.gripper), pick(out.collision), pick(tg.rotation),
-                                   pick(tg.gripper), pick(tg.collision)))
+        terms.update(action_losses(pick(out.rotation), pick(out.gripper), pick(out.collision), pick(target.rotation),
+                                   pick(target.gripper), pick(target.collision)))
         if scale != 1.0:
             terms = {k: v * scale for k, v in terms.items()}
         if recon:
@@ -227,9 +206,9 @@ class PerAct3DPolicy(PreTrainedPolicy):
             best_patch = out.translation_patch.argmax(-1)
             info["translation_patch_accuracy"] = float((best_patch == target_patch).float().mean())
             info["translation_offset_accuracy"] = float((out.translation_offset.argmax(-1) == target_offset).float().mean())
-            info["rotation_accuracy"] = float((out.rotation.argmax(-1) == tg.rotation).float().mean())
-            info["gripper_accuracy"] = float((out.gripper.argmax(-1) == tg.gripper).float().mean())
-            info["collision_accuracy"] = float((out.collision.argmax(-1) == tg.collision).float().mean())
+            info["rotation_accuracy"] = float((out.rotation.argmax(-1) == target.rotation).float().mean())
+            info["gripper_accuracy"] = float((out.gripper.argmax(-1) == target.gripper).float().mean())
+            info["collision_accuracy"] = float((out.collision.argmax(-1) == target.collision).float().mean())
             info["occupied_patches_per_sample"] = float(vox.patch_occupied.sum()) / vox.batch_size
             if recon:
                 pred, true = out.occupancy_patch > 0, vox.patch_occupied
@@ -243,12 +222,15 @@ class PerAct3DPolicy(PreTrainedPolicy):
     # ---------------------------------------------------------------- internals
     def _run_network(self, vox: VoxelBatch, hidden: Tensor | None, proprio: Tensor, tasks: list[str], *,
                      offset_patch: Tensor | None, recon: bool, top_patches: int | None = None):
-        visible = torch.ones_like(vox.patch_id, dtype=torch.bool)  # (V,)
+        """The network on a voxelized batch: the encoder sees the occupied rows not hidden; with `recon`, every
+        row is reconstructed and the patch occupancy returned."""
+        visible = vox.patch_occupied[vox.patch_sample, vox.patch_id]  # (V,) all True but in with_every_patch()
         if hidden is not None:
-            visible = ~hidden[vox.patch_sample, vox.patch_id]
+            visible = visible & ~hidden[vox.patch_sample, vox.patch_id]
         recon_rows = torch.arange(vox.patch_id.numel(), device=proprio.device) if recon else None
-        return self.model(vox.patch_features, vox.patch_sample, vox.patch_id, visible, hidden, proprio, tasks,
-                          offset_patch=offset_patch, top_patches=top_patches, occupancy=recon,
+        inputs = NetworkInput(patch_features=vox.patch_features, patch_sample=vox.patch_sample, patch_id=vox.patch_id,
+                              visible=visible, hidden=hidden, proprio=proprio, texts=tasks)
+        return self.model(inputs, offset_patch=offset_patch, top_patches=top_patches, occupancy=recon,
                           recon_rows=recon_rows)
 
     def _view_shifts(self) -> Tensor:
@@ -257,13 +239,33 @@ class PerAct3DPolicy(PreTrainedPolicy):
         signs = torch.tensor([[0, 0, 0], [1, 1, 1], [-1, -1, 1], [-1, 1, -1], [1, -1, -1]], dtype=torch.float32)
         return signs[: self.config.inference_shifts] * self.voxelizer.voxel_size() * (self.config.patch_size / 2)
 
-    def _translation(self, out) -> Tensor:
-        """(B, 3) world position from log p(voxel) over the candidate patches' voxels: the centre of the most
-        likely voxel, or with translation_window_cm = r > 0 the probability-weighted mean of the voxels within r
-        of it. Why: a bar's grasp line is a ridge of nearly equal voxels, and its argmax lands anywhere along it
-        (docs/results/translation_window.md)."""
+    def _decode(self, out, shifts: Tensor) -> Tensor:
+        """(K * B) copies' network outputs, copy-major, and their (K, 3) shifts -> (B, 9) actions.
+
+        Translation: per copy `_translation` (the best voxel's centre, or the window's mean), shifted back, the
+        median over copies, kept inside the scene bounds. Rotation, gripper, collision: the argmax of the copies'
+        summed log-probabilities."""
+        k = shifts.shape[0]
+        b = out.rotation.shape[0] // k
+        best = out.best_voxel()  # (K * B,) patch-major voxel ids
+        xyz = (self._translation(out, best).view(k, b, 3) - shifts[:, None]).median(0).values  # (B, 3)
+
+        def vote(logits: Tensor) -> Tensor:  # (K * B, ..., n) -> (B, ...)
+            return logits.log_softmax(-1).view(k, b, *logits.shape[1:]).sum(0).argmax(-1)
+
+        ijk = patch_major_to_ijk(best[:b], self.config.voxel_size, self.config.patch_size)  # (B, 3)
+        action = self.codec.decode(ijk, vote(out.rotation), vote(out.gripper), vote(out.collision))
+        lo, hi = torch.tensor(self.config.scene_bounds, device=xyz.device).view(2, 3)
+        action[:, schema.ACTION_SLICES["position"]] = torch.minimum(torch.maximum(xyz, lo), hi)  # shifted back inside
+        return action
+
+    def _translation(self, out, best: Tensor) -> Tensor:
+        """(B, 3) world position from log p(voxel) over the candidate patches' voxels and the best one's id (B,):
+        the centre of that voxel, or with translation_window_cm = r > 0 the probability-weighted mean of the
+        voxels within r of it. Why: a bar's grasp line is a ridge of nearly equal voxels, and its argmax lands
+        anywhere along it (docs/results/translation_window.md)."""
         cfg = self.config
-        centre = self.codec.voxel_centre(patch_major_to_ijk(out.best_voxel(), cfg.voxel_size, cfg.patch_size))
+        centre = self.codec.voxel_centre(patch_major_to_ijk(best, cfg.voxel_size, cfg.patch_size))
         if cfg.translation_window_cm == 0:
             return centre  # (B, 3)
         ids = out.candidate_voxel_ids()  # (B, K p^3)
@@ -272,13 +274,6 @@ class PerAct3DPolicy(PreTrainedPolicy):
         near = (xyz - centre[:, None]).norm(dim=-1) <= cfg.translation_window_cm / 100 + 1e-6  # the best included
         weights = out.candidate_log_probs().flatten(1).masked_fill(~near, float("-inf")).softmax(-1)  # (B, K p^3)
         return (weights[..., None] * xyz).sum(1)
-
-    def _decode(self, out) -> Tensor:
-        """One pass's action: `_translation`, and the argmax of every other head."""
-        ijk = patch_major_to_ijk(out.best_voxel(), self.config.voxel_size, self.config.patch_size)
-        action = self.codec.decode(ijk, out.rotation.argmax(-1), out.gripper.argmax(-1), out.collision.argmax(-1))
-        action[:, :3] = self._translation(out)
-        return action
 
     def _observation(self, batch: dict) -> tuple[Tensor, Tensor, Tensor, Tensor, list[str]]:
         obs = batch_to_points(batch, self.config, next(self.parameters()).device)

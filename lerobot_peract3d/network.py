@@ -9,23 +9,22 @@ encode -> decode -> local -> heads.
 - decode: an MAE-style single-head cross-attention of one query per patch (all P^3 = 8000) over the latents,
   query = positional embedding + proprio + content (the patch's own token if visible, `mask_token` if masked,
   `empty_token` if visible but empty). Every map of the query that is needed at all patches is linear, so the
-  (B, P^3, d) query tensor is never built. It gives the coarse occupancy logit of every patch and, at the
-  patches that need it, a refined feature for the per-voxel reconstruction heads (occupancy, RGB).
-- local (`decoder="local"`, the default): the translation decoder, a small FiLM-conditioned 3D conv U-Net over
+  (B, P^3, d) query tensor is never built. It gives the occupancy logit of every patch and, at the patches that
+  need it, a refined feature for the per-voxel reconstruction heads (occupancy, RGB).
+- local: the translation decoder, a small FiLM-conditioned 3D conv U-Net over
   the 20^3 patch grid, fed with each patch's voxel content (occupancy + RGB of its 125 voxels, no absolute
   coordinates) and a readout of the decoded latents (`local_readout_dim` wide). Its weights are shared over the
   grid and its receptive field is +-6 patches (+-30 cm), so "a handle here means a pre-grasp two patches out" is
   one kernel, reused at every pose: the role of PerAct's convolutional upsampler, at ~1/100 of its cost. It has no
   per-patch learned bias. A patch's in-patch offsets and its local feature come from an MLP over the U-Net's
   feature there plus a skip of the voxel content of its neighbour patches (+-local_skip_radius): sub-patch
-  precision from the handle's own voxels. `decoder="query"` keeps the earlier translation head (linear in the
-  decoded query, with the learned position embedding), for side-by-side measurement.
+  precision from the handle's own voxels.
 - heads: translation log p(voxel) = log_softmax over patches + log_softmax over the patch's 125 offsets, a
   proper distribution over all 10^6 voxels whose cross-entropy needs offsets at the target patch only. At
   inference offsets are computed at the `top_patches` most likely patches (all of them when None, e.g. for
   pictures). Rotation (3 x 72), gripper and collision logits come from an MLP over the pooled latents, proprio
   and language, the local feature at the next position's patch (the target's in training, the chosen one at
-  inference) and, for the local decoder, a global max-pool of its conv features (as PerAct's heads read).
+  inference) and a global max-pool of the local decoder's conv features (as PerAct's heads read).
 Attention dropout applies in the encoder and latent layers; the decoder's (B, 8000, 64) attention map is left
 undropped (sampling that mask alone cost ~15% of a CPU training step).
 Sizes: B batch, V occupied patches in the batch, N visible tokens per sample (padded), L language tokens,
@@ -41,8 +40,11 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from lerobot_peract3d import schema
 from lerobot_peract3d.text import TextEncoder
-from lerobot_peract3d.voxelizer import NUM_FEATURES, OCCUPANCY_CHANNEL, STORED_FEATURES, voxel_coordinates
+from lerobot_peract3d.voxelizer import (
+    CONTENT_CHANNELS, CONTENT_FEATURES, NUM_FEATURES, OCCUPANCY_CHANNEL, STORED_FEATURES, voxel_coordinates,
+)
 
 
 @dataclass
@@ -68,7 +70,6 @@ class NetworkConfig:
     text_vocab_size: int
     text_max_len: int
     head_hidden_dim: int
-    decoder: str
     local_channels: int
     local_coarse_channels: int
     local_hidden_dim: int
@@ -77,7 +78,7 @@ class NetworkConfig:
     mask_scope: str  # "encoder": the local decoder also sees the patches hidden from the encoder
 
     @classmethod
-    def from_policy_config(cls, config, rotation_bins: int, proprio_dim: int = 4) -> "NetworkConfig":
+    def from_policy_config(cls, config, rotation_bins: int, proprio_dim: int = schema.PROPRIO_DIM) -> "NetworkConfig":
         """Sizes from a PerAct3DConfig (the policy config names the grid and patch `voxel_size`, `patch_size`)."""
         shared = {f.name: getattr(config, f.name) for f in fields(cls)
                   if f.name not in ("grid", "patch", "rotation_bins", "proprio_dim")}
@@ -172,7 +173,17 @@ def _pack(sample: Tensor, batch_size: int) -> tuple[Tensor, Tensor, int]:
     return slot, counts, int(counts.max()) if sample.numel() else 0
 
 
-DECODERS = ("local", "query")
+@dataclass
+class NetworkInput:
+    """A voxelized batch as the network reads it: the occupied (or, for `reconstruct`, every) patches' rows."""
+
+    patch_features: Tensor  # (V, p^3, 7) stored voxel features (voxelizer.STORED_FEATURES)
+    patch_sample: Tensor  # (V,) sample of each row, rows sorted by sample
+    patch_id: Tensor  # (V,) patch of each row, in [0, P^3)
+    visible: Tensor  # (V,) bool: rows the encoder sees (occupied and not hidden)
+    hidden: Tensor | None  # (B, P^3) bool: patches hidden by masking, or None
+    proprio: Tensor  # (B, schema.PROPRIO_DIM)
+    texts: list[str]  # B instructions
 
 
 @dataclass
@@ -191,18 +202,18 @@ class Decoded:
     """The patch queries' attention over the latents, in factorized form (see `decode`)."""
 
     attn: Tensor  # (B, P^3, L_lat)
-    vo: Tensor  # (B, L_lat, d) values already mapped to the query space
-    table: Tensor  # (2 + Nv, d) query contents: empty token, mask token, visible tokens
-    kind: Tensor  # (B, P^3) row of `table` each patch's content is
-    coarse: Tensor  # (B, P^3, 2) query-linear logits: translation (decoder="query"), occupancy
+    values_out: Tensor  # (B, L_lat, d) values already mapped to the query space by dec_out
+    contents: Tensor  # (2 + Nv, d) query contents: empty token, mask token, visible tokens
+    content_row: Tensor  # (B, P^3) the row of `contents` each patch's query holds
+    occupancy_logits: Tensor | None  # (B, P^3) patch occupancy, linear in the query (None: not asked for)
 
 
 @dataclass
-class Local:
-    """The translation decoder's output: what the heads read."""
+class TranslationDecoding:
+    """The local decoder's output: what the heads read."""
 
     patch_logits: Tensor  # (B, P^3) translation logit of every patch
-    pooled: list[Tensor]  # global features for the rotation/gripper/collision MLP: [(B, c)] or []
+    pooled: Tensor  # (B, c) global max-pool of the conv features, for the rotation/gripper/collision MLP
     features: Callable[[Tensor], Tensor]  # patches (B, K) -> local features (B, K, hidden)
 
 
@@ -216,11 +227,11 @@ class LocalDecoder(nn.Module):
     def __init__(self, cfg: NetworkConfig, cond_dim: int):
         super().__init__()
         p3, c, cc = cfg.patch**3, cfg.local_channels, cfg.local_coarse_channels
-        r = cfg.local_readout_dim or c
+        readout_dim = cfg.local_readout_dim or c
         self.n = cfg.grid // cfg.patch
-        self.content_embed = nn.Linear(p3 * 4, c, bias=False)  # RGB + occupancy of a patch's voxels
-        self.readout = nn.Linear(cfg.token_dim, r)  # readout of the decoded latents
-        self.stem = nn.Conv3d(c + r + 2, c, 1)  # + 2 flags: visible-occupied, hidden
+        self.content_embed = nn.Linear(p3 * CONTENT_FEATURES, c, bias=False)  # RGB + occupancy of a patch's voxels
+        self.readout = nn.Linear(cfg.token_dim, readout_dim)  # readout of the decoded latents
+        self.stem = nn.Conv3d(c + readout_dim + 2, c, 1)  # + 2 flags: visible-occupied, hidden
         self.down = nn.Conv3d(c, cc, 3, stride=2, padding=1)  # n^3 -> (n/2)^3: 10 cm cells
         self.mid = nn.ModuleList(nn.Conv3d(cc, cc, 3, padding=1) for _ in range(2))
         self.up = nn.Conv3d(cc, c, 1)
@@ -230,12 +241,12 @@ class LocalDecoder(nn.Module):
         nn.init.zeros_(self.film.weight)
         nn.init.zeros_(self.film.bias)  # start as plain convolutions
         self.logit = nn.Conv3d(c, 1, 1)
-        r = cfg.local_skip_radius
-        self.offset_mlp = nn.Sequential(nn.Linear(((2 * r + 1) ** 3 + 1) * c, cfg.local_hidden_dim), nn.GELU())
+        radius = cfg.local_skip_radius
+        self.offset_mlp = nn.Sequential(nn.Linear(((2 * radius + 1) ** 3 + 1) * c, cfg.local_hidden_dim), nn.GELU())
         # (P^3, (2r+1)^3) ids of each patch's neighbours within +-r patches; outside the grid -> P^3 (a zero row)
         n = self.n
         ijk = torch.stack(torch.meshgrid(*[torch.arange(n)] * 3, indexing="ij"), -1).reshape(-1, 1, 3)
-        step = torch.stack(torch.meshgrid(*[torch.arange(-r, r + 1)] * 3, indexing="ij"), -1).reshape(1, -1, 3)
+        step = torch.stack(torch.meshgrid(*[torch.arange(-radius, radius + 1)] * 3, indexing="ij"), -1).reshape(1, -1, 3)
         nb = ijk + step  # (P^3, 27, 3)
         inside = ((nb >= 0) & (nb < n)).all(-1)
         ids = (nb[..., 0] * n + nb[..., 1]) * n + nb[..., 2]
@@ -286,8 +297,6 @@ class LocalDecoder(nn.Module):
 class PerAct3DNetwork(nn.Module):
     def __init__(self, cfg: NetworkConfig):
         super().__init__()
-        if cfg.decoder not in DECODERS:
-            raise ValueError(f"decoder must be one of {DECODERS}; got {cfg.decoder!r}")
         self.cfg = cfg
         p3 = cfg.patch**3
         self.num_patches = (cfg.grid // cfg.patch) ** 3
@@ -306,57 +315,49 @@ class PerAct3DNetwork(nn.Module):
         self.encoder = Block(dl, d, cfg.cross_heads, cfg.cross_dim_head, cfg.attn_dropout)
         self.layers = nn.ModuleList(Block(dl, dl, cfg.self_heads, cfg.self_dim_head, cfg.attn_dropout)
                                     for _ in range(cfg.self_attn_layers))
-        # decode: single-head cross-attention of patch queries over the latents, written out so the coarse
-        # outputs never materialize the (B, P^3, d) attention output
+        # decode: single-head cross-attention of patch queries over the latents, written out so the occupancy
+        # logits never materialize the (B, P^3, d) attention output
         self.mask_token = nn.Parameter(torch.randn(d) * 0.02)
         self.empty_token = nn.Parameter(torch.randn(d) * 0.02)
         self.dec_norm_kv = nn.LayerNorm(dl)
         self.dec_q = nn.Linear(d, dh, bias=False)
         self.dec_kv = nn.Linear(dl, 2 * dh, bias=False)
         self.dec_out = nn.Linear(dh, d)
-        self.coarse_head = nn.Linear(d, 2)  # translation patch logit (decoder="query"), occupancy patch logit
-        # plus a per-sample linear scorer of the queries made from the pooled scene + instruction: lets the
-        # instruction pick patches directly ("top" vs "bottom" drawer) at the cost of one (B, P^3, d) bmm
-        self.coarse_dynamic = nn.Linear(cond_dim, 2 * d)
+        self.coarse_head = nn.Linear(d, 1)  # occupancy logit of a patch
+        # plus a per-sample linear scorer of the queries made from the pooled scene + instruction, at the cost of
+        # one (B, P^3, d) bmm
+        self.coarse_dynamic = nn.Linear(cond_dim, d)
         self.fine_mlp = FeedForward(d, cfg.decoder_ff_mult)
         self.fine_norm = nn.LayerNorm(d)
         self.occupancy_head = nn.Linear(d, p3)
         self.rgb_head = nn.Linear(d, p3 * 3)
-        # local
-        if cfg.decoder == "local":
-            self.local_decoder = LocalDecoder(cfg, cond_dim)
-            local_dim, global_dim = cfg.local_hidden_dim, cfg.local_channels
-        else:
-            local_dim, global_dim = d, 0
+        self.local_decoder = LocalDecoder(cfg, cond_dim)
         # heads
-        self.offset_head = nn.Linear(local_dim, p3)
+        self.offset_head = nn.Linear(cfg.local_hidden_dim, p3)
         self.action_mlp = nn.Sequential(
-            nn.Linear(cond_dim + local_dim + global_dim, cfg.head_hidden_dim), nn.GELU(),
+            nn.Linear(cond_dim + cfg.local_hidden_dim + cfg.local_channels, cfg.head_hidden_dim), nn.GELU(),
             nn.Linear(cfg.head_hidden_dim, cfg.head_hidden_dim), nn.GELU(),
             nn.Linear(cfg.head_hidden_dim, 3 * cfg.rotation_bins + 4),
         )
 
-    def forward(self, patch_features: Tensor, patch_sample: Tensor, patch_id: Tensor, visible: Tensor,
-                hidden: Tensor | None, proprio: Tensor, texts: list[str], *, offset_patch: Tensor | None = None,
-                top_patches: int | None = None, occupancy: bool = False,
-                recon_rows: Tensor | None = None) -> NetworkOutput:
-        """patch_features (V, p^3, 7), patch_sample/patch_id/visible (V,), hidden (B, P^3) bool or None,
-        proprio (B, 4), texts: B strings.
-        offset_patch (B,): the one patch per sample to compute translation offsets at (training: the target's);
+    def forward(self, x: NetworkInput, *, offset_patch: Tensor | None = None, top_patches: int | None = None,
+                occupancy: bool = False, recon_rows: Tensor | None = None) -> NetworkOutput:
+        """offset_patch (B,): the one patch per sample to compute translation offsets at (training: the target's);
         None computes them at the `top_patches` most likely patches (None: at every patch). occupancy: also
-        return patch occupancy logits. recon_rows (R,): rows of the V occupied patches to return per-voxel
-        occupancy and RGB for (sorted by sample)."""
-        enc = self.encode(patch_features, patch_sample, patch_id, visible, proprio, texts)
-        dec = self.decode(enc, patch_sample, patch_id, hidden)
-        loc = self.local(enc, dec, patch_features, patch_sample, patch_id)
-        return self.heads(enc, dec, loc, patch_sample, patch_id, offset_patch, top_patches, occupancy, recon_rows)
+        return patch occupancy logits. recon_rows (R,): rows of x's V rows to return per-voxel occupancy and RGB
+        for (sorted by sample)."""
+        enc = self.encode(x)
+        dec = self.decode(enc, x.patch_sample, x.patch_id, x.hidden, occupancy)
+        loc = self.local(enc, dec, x.patch_features, x.patch_sample, x.patch_id)
+        return self.heads(enc, dec, loc, x.patch_sample, x.patch_id, offset_patch, top_patches, recon_rows)
 
-    def encode(self, patch_features: Tensor, patch_sample: Tensor, patch_id: Tensor, visible: Tensor,
-               proprio: Tensor, texts: list[str]) -> Encoded:
+    def encode(self, x: NetworkInput) -> Encoded:
         """Visible occupied patches + proprio + language -> latents."""
+        patch_features, proprio = x.patch_features, x.proprio
         b, dev = proprio.shape[0], proprio.device
         d = self.cfg.token_dim
-        rows = visible.nonzero().flatten()  # (Nv,) sorted by sample
+        rows = x.visible.nonzero().flatten()  # (Nv,) sorted by sample
+        patch_sample, patch_id, texts = x.patch_sample, x.patch_id, x.texts
         s, pid = patch_sample[rows], patch_id[rows]
         seen = patch_features if rows.numel() == patch_features.shape[0] else patch_features[rows]  # no copy if all
         tok = self.embed_patches(seen, pid)  # (Nv, d) content of each visible patch
@@ -388,8 +389,9 @@ class PerAct3DNetwork(nn.Module):
         coord_bias = torch.einsum("dvc,vc->d", w_coord, self.voxel_in_patch)  # (d,)
         return tok + F.linear(self.patch_shift[patch_id], w_coord.sum(1), coord_bias)
 
-    def decode(self, enc: Encoded, patch_sample: Tensor, patch_id: Tensor, hidden: Tensor | None) -> Decoded:
-        """Every patch's query attends to the latents; coarse logits of every patch.
+    def decode(self, enc: Encoded, patch_sample: Tensor, patch_id: Tensor, hidden: Tensor | None,
+               occupancy: bool) -> Decoded:
+        """Every patch's query attends to the latents; with `occupancy`, the occupancy logit of every patch.
 
         A query is q = pos + content + proprio, content one of: empty token, mask token, a visible patch's own
         token. Every map of q used for all patches is linear, so it splits into a batch-independent map of the
@@ -398,59 +400,53 @@ class PerAct3DNetwork(nn.Module):
         b, n, d = enc.prop.shape[0], self.num_patches, self.cfg.token_dim
         dev, prop = enc.prop.device, enc.prop
         s, pid = patch_sample[enc.rows], patch_id[enc.rows]
-        table = torch.cat([self.empty_token[None], self.mask_token[None], enc.tok], 0)  # (2 + Nv, d) contents
-        kind = hidden.long() if hidden is not None else torch.zeros(b, n, dtype=torch.long, device=dev)
-        kind = kind.index_put((s, pid), torch.arange(enc.rows.numel(), device=dev) + 2)  # (B, P^3) row of table
+        contents = torch.cat([self.empty_token[None], self.mask_token[None], enc.tok], 0)  # (2 + Nv, d)
+        content_row = hidden.long() if hidden is not None else torch.zeros(b, n, dtype=torch.long, device=dev)
+        content_row = content_row.index_put((s, pid), torch.arange(enc.rows.numel(), device=dev) + 2)  # (B, P^3)
         k, v = self.dec_kv(self.dec_norm_kv(enc.z)).chunk(2, -1)  # (B, L_lat, dh) each
         # queries carry the proprio too (PerAct's decoder skip-connects its proprio-tiled input features)
-        qp = self.dec_q(table)[kind] + self.dec_q(self.patch_pos) + self.dec_q(prop)  # (B, P^3, dh) = dec_q(q)
+        qp = self.dec_q(contents)[content_row] + self.dec_q(self.patch_pos) + self.dec_q(prop)  # (B, P^3, dh)
         # the 1/sqrt(dh) scale goes on the (B, dh, L_lat) keys, not on the (B, P^3, L_lat) logits
         attn = torch.softmax(qp @ (k.transpose(1, 2) * k.shape[-1] ** -0.5), -1)  # (B, P^3, L_lat)
-        vo = v @ self.dec_out.weight.T  # (B, L_lat, d): values already mapped to the query space
-        # coarse = head(q + attn @ vo + out_bias) + q . dynamic(cond)
-        w_head = self.coarse_head.weight  # (2, d)
-        w_dyn = self.coarse_dynamic(enc.cond).reshape(b, d, 2) * d**-0.5  # (B, d, 2) per-sample scorer
-        dyn_table = (table @ w_dyn).gather(1, kind[..., None].expand(-1, -1, 2))  # (B, P^3, 2)
-        coarse = (F.linear(table, w_head)[kind] + self.coarse_head(self.patch_pos)  # head(q)
-                  + attn @ (vo @ w_head.T) + self.dec_out.bias @ w_head.T  # head(attention output)
-                  + dyn_table + self.patch_pos @ w_dyn  # q . dynamic, content and position parts
-                  + F.linear(prop, w_head) + prop @ w_dyn)  # (B, P^3, 2); the proprio part of q, per sample
-        return Decoded(attn=attn, vo=vo, table=table, kind=kind, coarse=coarse)
+        values_out = v @ self.dec_out.weight.T  # (B, L_lat, d): values already mapped to the query space
+        logits = None
+        if occupancy:
+            # occupancy = head(q + attn @ values_out + out_bias) + q . dynamic(cond)
+            w_head = self.coarse_head.weight  # (1, d)
+            w_dyn = self.coarse_dynamic(enc.cond).reshape(b, d, 1) * d**-0.5  # (B, d, 1) per-sample scorer
+            dyn_contents = (contents @ w_dyn).gather(1, content_row[..., None])  # (B, P^3, 1)
+            logits = (F.linear(contents, w_head)[content_row] + self.coarse_head(self.patch_pos)  # head(q)
+                      + attn @ (values_out @ w_head.T) + self.dec_out.bias @ w_head.T  # head(attention output)
+                      + dyn_contents + self.patch_pos @ w_dyn  # q . dynamic, content and position parts
+                      + F.linear(prop, w_head) + prop @ w_dyn)[..., 0]  # (B, P^3); the proprio part of q
+        return Decoded(attn=attn, values_out=values_out, contents=contents, content_row=content_row,
+                       occupancy_logits=logits)
 
     def local(self, enc: Encoded, dec: Decoded, patch_features: Tensor, patch_sample: Tensor,
-              patch_id: Tensor) -> Local:
-        """Translation patch logits, pooled features and a local-feature function, from the chosen decoder."""
+              patch_id: Tensor) -> TranslationDecoding:
+        """Translation patch logits, pooled features and a local-feature function, from the local decoder."""
         b, dev = enc.prop.shape[0], enc.prop.device
-        if self.cfg.decoder == "query":
-            samples = torch.arange(b, device=dev)
-
-            def query_features(patches: Tensor) -> Tensor:  # (B, K) -> (B, K, d)
-                k = patches.shape[1]
-                return self.fine(enc, dec, samples.repeat_interleave(k), patches.flatten()).reshape(b, k, -1)
-
-            return Local(patch_logits=dec.coarse[..., 0], pooled=[], features=query_features)
         ld = self.local_decoder
         # the patches whose content the local decoder sees: those the encoder saw, or every occupied one (all the
         # rows in training and select_action; `reconstruct` also passes empty rows)
         rows = enc.rows
         if self.cfg.mask_scope == "encoder":
             rows = (patch_features[..., OCCUPANCY_CHANNEL] > 0).any(-1).nonzero().flatten()  # (Nr,) rows holding points
-        content = patch_features[..., 3:7]  # (V, p^3, 4) RGB + occupancy, no coordinates (a view)
-        vis = (content if rows.numel() == content.shape[0] else content[rows]).flatten(1)  # (Nr, p^3 * 4)
+        content = patch_features[..., CONTENT_CHANNELS]  # (V, p^3, 4) RGB + occupancy, no coordinates (a view)
+        seen_content = (content if rows.numel() == content.shape[0] else content[rows]).flatten(1)  # (Nr, p^3 * 4)
         emb = torch.zeros(b, self.num_patches, self.cfg.local_channels, device=dev, dtype=enc.tok.dtype)
-        emb[patch_sample[rows], patch_id[rows]] = ld.content_embed(vis)  # (B, P^3, c)
+        emb[patch_sample[rows], patch_id[rows]] = ld.content_embed(seen_content)  # (B, P^3, c)
         seen = torch.zeros(b, self.num_patches, device=dev, dtype=emb.dtype)
         seen[patch_sample[rows], patch_id[rows]] = 1.0
-        flags = torch.stack([seen, (dec.kind == 1).to(emb.dtype)], -1)  # (B, P^3, 2) content seen, hidden
-        # readout(attn @ vo + out_bias) without building the (B, P^3, d) attention output
-        readout = dec.attn @ (dec.vo @ ld.readout.weight.T) + ld.readout(self.dec_out.bias)  # (B, P^3, r)
+        flags = torch.stack([seen, (dec.content_row == 1).to(emb.dtype)], -1)  # (B, P^3, 2) content seen, hidden
+        # readout(attn @ values_out + out_bias) without building the (B, P^3, d) attention output
+        readout = dec.attn @ (dec.values_out @ ld.readout.weight.T) + ld.readout(self.dec_out.bias)  # (B, P^3, r)
         patch_logits, feats = ld(emb, readout, flags, enc.cond)  # (B, P^3), (B, P^3, c)
-        return Local(patch_logits=patch_logits, pooled=[feats.amax(1)],
-                     features=lambda patches: ld.patch_features(feats, emb, patches))
+        return TranslationDecoding(patch_logits=patch_logits, pooled=feats.amax(1),
+                                   features=lambda patches: ld.patch_features(feats, emb, patches))
 
-    def heads(self, enc: Encoded, dec: Decoded, loc: Local, patch_sample: Tensor, patch_id: Tensor,
-              offset_patch: Tensor | None, top_patches: int | None, occupancy: bool,
-              recon_rows: Tensor | None) -> NetworkOutput:
+    def heads(self, enc: Encoded, dec: Decoded, loc: TranslationDecoding, patch_sample: Tensor, patch_id: Tensor,
+              offset_patch: Tensor | None, top_patches: int | None, recon_rows: Tensor | None) -> NetworkOutput:
         """In-patch offsets at the target patch (training) or the candidates (inference); reconstruction of the
         requested rows; rotation, gripper and collision from the pooled and local features."""
         b, dev = enc.prop.shape[0], enc.prop.device
@@ -467,24 +463,25 @@ class PerAct3DNetwork(nn.Module):
             local = h[torch.arange(b, device=dev), lp.flatten(1).argmax(-1) // offsets.shape[-1]]  # (B, hidden)
         occ_voxel = rgb = None
         if recon_rows is not None:
-            yr = self.fine(enc, dec, patch_sample[recon_rows], patch_id[recon_rows])  # (R, d)
-            occ_voxel = self.occupancy_head(yr)  # (R, p^3)
-            rgb = torch.tanh(self.rgb_head(yr)).reshape(recon_rows.numel(), self.cfg.patch**3, 3)  # (R, p^3, 3)
-        out = self.action_mlp(torch.cat([enc.cond, local, *loc.pooled], -1))  # (B, 3 * bins + 4)
+            recon_features = self.refined_features(enc, dec, patch_sample[recon_rows], patch_id[recon_rows])  # (R, d)
+            occ_voxel = self.occupancy_head(recon_features)  # (R, p^3)
+            rgb = torch.tanh(self.rgb_head(recon_features)).reshape(recon_rows.numel(), self.cfg.patch**3, 3)
+        out = self.action_mlp(torch.cat([enc.cond, local, loc.pooled], -1))  # (B, 3 * bins + 4)
         nb = self.cfg.rotation_bins
         return NetworkOutput(
             translation_patch=loc.patch_logits, translation_offset=offsets,
             rotation=out[:, :3 * nb].reshape(b, 3, nb), gripper=out[:, 3 * nb:3 * nb + 2],
-            collision=out[:, 3 * nb + 2:], occupancy_patch=dec.coarse[..., 1] if occupancy else None,
+            collision=out[:, 3 * nb + 2:], occupancy_patch=dec.occupancy_logits,
             occupancy_voxel=occ_voxel, rgb=rgb, offset_patches=candidates,
         )
 
-    def fine(self, enc: Encoded, dec: Decoded, rs: Tensor, ps: Tensor) -> Tensor:
-        """Decoded + refined features (R, d) of patches ps of samples rs (rows sorted by sample)."""
+    def refined_features(self, enc: Encoded, dec: Decoded, samples: Tensor, patches: Tensor) -> Tensor:
+        """Decoded + refined features (R, d) of the given (sample, patch) rows, sorted by sample: the input of the
+        per-voxel reconstruction heads."""
         b = enc.prop.shape[0]
-        sl, _, r_max = _pack(rs, b)
+        slots, _, r_max = _pack(samples, b)
         a = torch.zeros(b, r_max, dec.attn.shape[-1], device=dec.attn.device, dtype=dec.attn.dtype)
-        a[rs, sl] = dec.attn[rs, ps]
-        y = (dec.table[dec.kind[rs, ps]] + self.patch_pos[ps] + enc.prop[rs, 0] + (a @ dec.vo)[rs, sl]
-             + self.dec_out.bias)  # (R, d)
+        a[samples, slots] = dec.attn[samples, patches]
+        y = (dec.contents[dec.content_row[samples, patches]] + self.patch_pos[patches] + enc.prop[samples, 0]
+             + (a @ dec.values_out)[samples, slots] + self.dec_out.bias)  # (R, d)
         return self.fine_norm(y + self.fine_mlp(y))

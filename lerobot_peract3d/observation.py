@@ -24,7 +24,6 @@ from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
 from lerobot_peract3d.geometry import as_matrices, check_calibration, depth_to_world_points, valid_depth_mask
 
 FINGER_SCALE = 25.0  # robosuite Panda finger qpos spans ~[0, 0.04] m: scaled to ~[0, 1]
-PROPRIO_GRIPPER_OPEN, PROPRIO_FINGERS = 0, slice(1, 3)  # PointObservation.proprio's layout (then time)
 # A sample whose median valid depth, all cameras together, is nearer than this is depth in another unit than
 # declared (metres read as millimetres put every point within millimetres of its camera, and a camera inside
 # the workspace then passes the in-workspace check): refused, never rescaled
@@ -37,7 +36,7 @@ class PointObservation:
     points: Tensor  # (B, N, 3) world metres, N = cameras x H x W
     colors: Tensor  # (B, N, 3) in [-1, 1]
     valid: Tensor  # (B, N) bool: a real depth return
-    proprio: Tensor  # (B, 4) PerAct's proprio: gripper open, two fingers, time
+    proprio: Tensor  # (B, schema.PROPRIO_DIM) PerAct's proprio, layout schema.PROPRIO_SLICES
     tasks: list[str]  # B instructions
 
 

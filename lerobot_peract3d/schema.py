@@ -128,6 +128,10 @@ FINGER_TRAVEL_M = 0.04  # the Panda's finger joints: left in [0, 0.04] m, right 
 # The keyframe action: absolute world-frame grip-site pose of the next keyframe.
 ACTION_NAMES: tuple[str, ...] = ("x", "y", "z", "qx", "qy", "qz", "qw", "gripper_open", "ignore_collision")
 ACTION_DIM = len(ACTION_NAMES)
+ACTION_SLICES = {"position": slice(0, 3), "quaternion": slice(3, 7), "gripper_open": 7, "ignore_collision": 8}
+# PerAct's proprio, which the policy forms from the state: gripper open, the two fingers (scaled), time
+PROPRIO_SLICES = {"gripper_open": 0, "fingers": slice(1, 3), "time": 3}
+PROPRIO_DIM = 4
 # a keyframe quaternion whose norm is off 1 by more than this is a bug upstream (a wrong layout, a zero), not
 # rounding: the codec and the eval env refuse it rather than normalize it into some rotation
 QUAT_NORM_TOLERANCE = 0.1

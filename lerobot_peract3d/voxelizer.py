@@ -25,7 +25,9 @@ from torch import Tensor
 
 NUM_FEATURES = 10  # mean xyz (3), mean rgb (3), occupancy (1), normalized index coords (3)
 STORED_FEATURES = 7  # the first 7, stored per voxel of the occupied patches; the coordinates follow from patch_id
-OCCUPANCY_CHANNEL = 6
+XYZ_CHANNELS, RGB_CHANNELS, OCCUPANCY_CHANNEL = slice(0, 3), slice(3, 6), 6
+CONTENT_CHANNELS = slice(3, 7)  # RGB + occupancy: what a voxel holds, without where it is
+CONTENT_FEATURES = 4
 
 
 def raster_to_patch_major(ijk: Tensor, grid: int, patch: int) -> Tensor:
@@ -73,7 +75,7 @@ class VoxelBatch:
     @property
     def voxel_rgb(self) -> Tensor:
         """(V, patch^3, 3) mean RGB in [-1, 1] (0 for empty voxels)."""
-        return self.patch_features[..., 3:6]
+        return self.patch_features[..., RGB_CHANNELS]
 
     @property
     def occupancy(self) -> Tensor:
@@ -82,6 +84,24 @@ class VoxelBatch:
                           device=self.voxel_occupied.device)
         out[self.patch_sample * self.num_patches + self.patch_id] = self.voxel_occupied
         return out.reshape(self.batch_size, self.num_patches, self.patch**3)
+
+    def with_every_patch(self) -> "VoxelBatch":
+        """The same batch with a row for every patch of every sample (B * P^3 rows, empty ones zero), for decoding
+        the whole grid (PerAct3DPolicy.reconstruct); `patch_occupied` still tells the occupied rows apart."""
+        b, n = self.batch_size, self.num_patches
+        dev = self.patch_features.device
+        rows = self.patch_sample * n + self.patch_id  # (V,) rows of the occupied patches among all B * P^3
+
+        def spread(x: Tensor) -> Tensor:
+            out = x.new_zeros(b * n, *x.shape[1:])
+            out[rows] = x
+            return out
+
+        return VoxelBatch(batch_size=b, grid=self.grid, patch=self.patch,
+                          patch_sample=torch.arange(b, device=dev).repeat_interleave(n),
+                          patch_id=torch.arange(n, device=dev).repeat(b), patch_features=spread(self.patch_features),
+                          voxel_occupied=spread(self.voxel_occupied), voxel_count=spread(self.voxel_count),
+                          patch_occupied=self.patch_occupied)
 
     def dense(self) -> Tensor:
         """The full grid (B, 10, G, G, G) in raster (i, j, k) = (x, y, z) order. Expensive: tests/pictures only."""
@@ -166,10 +186,11 @@ class Voxelizer:
         row_of = torch.cumsum(occupied, 0) - 1  # (B*P^3 + 1,) row of each occupied patch
         row_of[dump] = v  # dump row
         cell = row_of[gpatch] * p3 + torch.where(keep, offset, 0.0).long().flatten()  # (B*N,) compact table row
-        src = torch.cat([points, rgb.to(dt), torch.ones(b, n, 1, device=dev, dtype=dt)], -1).reshape(-1, 7)
-        acc = torch.zeros((v + 1) * p3, 7, device=dev, dtype=dt).scatter_add_(0, cell[:, None].expand(-1, 7), src)
-        acc = acc[: v * p3].reshape(v, p3, 7)  # (V, p^3, 7) sums of [xyz, rgb] and counts
-        count = acc[..., 6]
+        src = torch.cat([points, rgb.to(dt), torch.ones(b, n, 1, device=dev, dtype=dt)], -1).reshape(-1, STORED_FEATURES)
+        acc = torch.zeros((v + 1) * p3, STORED_FEATURES, device=dev, dtype=dt).scatter_add_(
+            0, cell[:, None].expand(-1, STORED_FEATURES), src)
+        acc = acc[: v * p3].reshape(v, p3, STORED_FEATURES)  # (V, p^3, 7) sums of [xyz, rgb] and counts
+        count = acc[..., OCCUPANCY_CHANNEL]
         occ = count > 0
         pid = patch_u % npatch
         # (V, p^3, 7) written in place: mean [xyz, rgb] (0 where empty), then occupancy; one pass each

@@ -13,10 +13,10 @@ from lerobot_peract3d.losses import (
     suggest_occupancy_weights, translation_loss, weighted_bce, rgb_loss,
 )
 from lerobot_peract3d.modeling_peract3d import PerAct3DPolicy
-from lerobot_peract3d.network import LocalDecoder, PerAct3DNetwork
+from lerobot_peract3d.network import LocalDecoder, NetworkInput, PerAct3DNetwork
 from lerobot_peract3d.text import tokenize
 from lerobot_peract3d.observation import batch_to_points
-from lerobot_peract3d.voxelizer import Voxelizer, patch_major_to_ijk, raster_to_patch_major
+from lerobot_peract3d.voxelizer import CONTENT_CHANNELS, Voxelizer, patch_major_to_ijk, raster_to_patch_major
 from tiny_configs import TINY_POLICY, tiny_network_config
 
 
@@ -33,13 +33,15 @@ def test_network_shapes():
     hidden = torch.zeros(3, 64, dtype=torch.bool)
     hidden[1, ::2] = True
     visible = ~hidden[vox.patch_sample, vox.patch_id]
-    args = (vox.patch_features, vox.patch_sample, vox.patch_id, visible, hidden, torch.zeros(3, 4), ["a", "b c", ""])
-    out = net(*args, offset_patch=torch.tensor([0, 5, 63]), occupancy=True, recon_rows=torch.arange(v))
+    x = NetworkInput(vox.patch_features, vox.patch_sample, vox.patch_id, visible, hidden, torch.zeros(3, 4),
+                     ["a", "b c", ""])
+    out = net(x, offset_patch=torch.tensor([0, 5, 63]), occupancy=True, recon_rows=torch.arange(v))
     assert out.translation_patch.shape == (3, 64) and out.translation_offset.shape == (3, 125)
     assert out.occupancy_patch.shape == (3, 64) and out.occupancy_voxel.shape == (v, 125)
     assert out.rgb.shape == (v, 125, 3) and out.rgb.abs().max() < 1
     assert out.rotation.shape == (3, 3, 72) and out.gripper.shape == (3, 2) and out.collision.shape == (3, 2)
-    full = net(*args)  # inference layout: offsets at every patch, a distribution over all 8000 voxels
+    assert net(x).occupancy_patch is None  # patch occupancy only when asked for
+    full = net(x)  # inference layout: offsets at every patch, a distribution over all 8000 voxels
     lp = full.translation_log_probs()
     assert lp.shape == (3, 20**3)
     torch.testing.assert_close(lp.exp().sum(-1), torch.ones(3))
@@ -117,8 +119,9 @@ def test_empty_cloud_is_refused_and_losses_stay_finite_on_an_empty_grid(reconstr
     p3 = policy.config.patch_size**3
     target = raster_to_patch_major(tg.voxel, vox.grid, vox.patch)
     rows = torch.arange(vox.patch_id.numel())
-    out = policy.model(vox.patch_features, vox.patch_sample, vox.patch_id, torch.ones_like(rows, dtype=torch.bool),
-                       None, obs.proprio, obs.tasks, offset_patch=target // p3, occupancy=True, recon_rows=rows)
+    out = policy.model(NetworkInput(vox.patch_features, vox.patch_sample, vox.patch_id,
+                                    torch.ones_like(rows, dtype=torch.bool), None, obs.proprio, obs.tasks),
+                       offset_patch=target // p3, occupancy=True, recon_rows=rows)
     loss = translation_loss(out.translation_patch, out.translation_offset, target // p3, target % p3)
     loss = loss + weighted_bce(out.occupancy_patch, vox.patch_occupied, 0.9) + rgb_loss(
         out.rgb, vox.voxel_rgb, vox.voxel_occupied, 0.85)
@@ -161,17 +164,16 @@ def _seeded_net_and_grid(**overrides):
     return net, vox, hidden, visible
 
 
-@pytest.mark.parametrize("decoder", ["local", "query"])
-def test_row_decoding_matches_all_patch_decoding(decoder):
+def test_row_decoding_matches_all_patch_decoding():
     """The training path (offsets at the target patch) and the inference path (every patch, or the top
     patches) agree."""
-    net, vox, hidden, visible = _seeded_net_and_grid(decoder=decoder)
-    args = (vox.patch_features, vox.patch_sample, vox.patch_id, visible, hidden, torch.randn(2, 4), ["a b", "c"])
+    net, vox, hidden, visible = _seeded_net_and_grid()
+    x = NetworkInput(vox.patch_features, vox.patch_sample, vox.patch_id, visible, hidden, torch.randn(2, 4), ["a b", "c"])
     target = torch.tensor([vox.patch_id[0].item(), 7])  # an occupied patch and (likely) an empty one
     with torch.no_grad():
-        rows = net(*args, offset_patch=target, occupancy=True, recon_rows=torch.arange(vox.patch_id.numel()))
-        full = net(*args)
-        top = net(*args, top_patches=3)
+        rows = net(x, offset_patch=target, occupancy=True, recon_rows=torch.arange(vox.patch_id.numel()))
+        full = net(x)
+        top = net(x, top_patches=3)
     torch.testing.assert_close(rows.translation_offset, full.translation_offset[torch.arange(2), target])
     torch.testing.assert_close(rows.translation_patch, full.translation_patch)
     # the top-3 candidates are the 3 best patches; their voxels' log-probs are the full distribution's, and
@@ -184,17 +186,17 @@ def test_row_decoding_matches_all_patch_decoding(decoder):
     assert torch.equal(full.best_voxel(), lp.argmax(-1))
 
 
-def test_coarse_outputs_equal_the_naive_decoder():
-    """The factorized coarse path equals head(q + attention(q)) + q . dynamic, with q = content + position +
-    proprio built explicitly (the query decoder's translation logits and both decoders' occupancy)."""
-    net, vox, hidden, visible = _seeded_net_and_grid(decoder="query")
+def test_patch_occupancy_equals_the_naive_decoder():
+    """The factorized occupancy logits equal head(q + attention(q)) + q . dynamic, with q = content + position +
+    proprio built explicitly."""
+    net, vox, hidden, visible = _seeded_net_and_grid()
     seen = {}
     net.layers[-1].register_forward_hook(lambda m, i, o: seen.__setitem__("z", o))
     net.coarse_dynamic.register_forward_hook(lambda m, i, o: seen.__setitem__("dyn", o))
     proprio = torch.randn(2, 4)
     with torch.no_grad():
-        out = net(vox.patch_features, vox.patch_sample, vox.patch_id, visible, hidden, proprio,
-                  ["a b", "c"], occupancy=True)
+        out = net(NetworkInput(vox.patch_features, vox.patch_sample, vox.patch_id, visible, hidden, proprio,
+                               ["a b", "c"]), occupancy=True)
         content = torch.where(hidden[..., None], net.mask_token, net.empty_token)
         rows = visible.nonzero().flatten()
         content[vox.patch_sample[rows], vox.patch_id[rows]] = net.embed_patches(vox.patch_features[rows],
@@ -203,9 +205,8 @@ def test_coarse_outputs_equal_the_naive_decoder():
         k, v = net.dec_kv(net.dec_norm_kv(seen["z"])).chunk(2, -1)
         attn = torch.softmax(net.dec_q(q) @ k.transpose(1, 2) / k.shape[-1] ** 0.5, -1)
         y = q + net.dec_out(attn @ v)
-        naive = net.coarse_head(y) + q @ seen["dyn"].reshape(2, 32, 2) / 32**0.5
-    torch.testing.assert_close(out.translation_patch, naive[..., 0], atol=1e-5, rtol=1e-5)
-    torch.testing.assert_close(out.occupancy_patch, naive[..., 1], atol=1e-5, rtol=1e-5)
+        naive = net.coarse_head(y)[..., 0] + (q * seen["dyn"][:, None]).sum(-1) / 32**0.5
+    torch.testing.assert_close(out.occupancy_patch, naive, atol=1e-5, rtol=1e-5)
 
 
 def test_seeded_training_forward_is_deterministic():
@@ -304,8 +305,8 @@ def test_mask_scope_decides_whether_the_local_decoder_sees_hidden_patches(scope)
     hidden[0, vox.patch_id[::2]] = True  # every other occupied patch
     visible = ~hidden[vox.patch_sample, vox.patch_id]
     changed = vox.patch_features.clone()
-    changed[~visible, :, 3:7] = torch.rand_like(changed[~visible, :, 3:7])  # other RGB/occupancy where hidden
-    outs = [net(f, vox.patch_sample, vox.patch_id, visible, hidden, torch.zeros(1, 4), ["open the drawer"],
+    changed[~visible, :, CONTENT_CHANNELS] = torch.rand_like(changed[~visible, :, CONTENT_CHANNELS])  # other RGB/occupancy where hidden
+    outs = [net(NetworkInput(f, vox.patch_sample, vox.patch_id, visible, hidden, torch.zeros(1, 4), ["open the drawer"]),
                 offset_patch=torch.tensor([3])).translation_patch for f in (vox.patch_features, changed)]
     assert torch.equal(outs[0], outs[1]) == (scope == "input")
 
@@ -351,7 +352,7 @@ def test_shifted_copies_give_the_median_translation_and_summed_log_probs():
     for d in shifts:  # each copy as its own plain pass
         out = policy._run_network(policy.voxelizer(points + d, colors, valid), None, proprio, tasks,
                                   offset_patch=None, recon=False, top_patches=policy.config.inference_patches)
-        xyz.append(policy._decode(out)[:, :3] - d)
+        xyz.append(policy._decode(out, torch.zeros(1, 3))[:, :3] - d)
         for head in logp:
             logp[head] = logp[head] + getattr(out, head).log_softmax(-1)
     xyz = torch.stack(xyz)  # (3, B, 3)

@@ -6,7 +6,7 @@ import json
 import pytest
 import torch
 
-from synthetic_scene import frame
+from synthetic_scene import frame, to_policy_batch
 
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import make_policy, make_pre_post_processors
@@ -150,6 +150,16 @@ def test_save_load_round_trip(dataset, tmp_path):
     torch.testing.assert_close(before, after, rtol=0, atol=0)
 
 
+def assert_same_scene(policy: PerAct3DPolicy, batch: dict, reference: dict, reference_policy=None) -> None:
+    """The policy reads `batch` as the same scene as `reference_policy` (default the same) reads `reference`: points within float rounding of the unit's
+    scale, the same valid pixels, proprio and tasks. (Their actions may still differ: an untrained net's near-ties
+    flip on a point that rounding moves across a voxel boundary.)"""
+    got, want = policy._observation(batch), (reference_policy or policy)._observation(reference)
+    torch.testing.assert_close(got[0], want[0], atol=1e-4, rtol=0)
+    assert torch.equal(got[2], want[2]) and torch.equal(got[3], want[3]) and got[4] == want[4]
+    assert torch.isfinite(policy.select_action(batch)).all()
+
+
 def test_errors_name_the_key(dataset):
     cfg, policy, pre, post = build(dataset)
     policy.eval()
@@ -181,7 +191,7 @@ def test_errors_name_the_key(dataset):
     with pytest.raises(ValueError, match="depth in another unit than depth_unit='m'"):
         policy.select_action(mm)
     mm[schema.DEPTH_SCALE_KEY] = torch.full((2, 1), 1e-3)  # declared by the batch, as the eval env does
-    torch.testing.assert_close(policy.select_action(mm), policy.select_action(good))
+    assert_same_scene(policy, mm, good)
     m_as_mm = dict(good)  # metres declared as millimetres: every point within mm of its camera, refused
     m_as_mm[schema.DEPTH_SCALE_KEY] = torch.full((2, 1), 1e-3)
     with pytest.raises(ValueError, match="median depth over all cameras is 1.* mm with the batch's observation.depth_scale_m"):
@@ -232,7 +242,7 @@ def test_depth_unit_and_bounds_come_from_the_dataset(dataset):
     policy_m.eval(), policy_mm.eval()
     batch_m, batch_mm = pre(first_batch(dataset, 2)), pre(first_batch(in_mm, 2))
     assert batch_mm[schema.depth_key("front")].max() > 100  # millimetres reach the policy
-    torch.testing.assert_close(policy_mm.select_action(batch_mm), policy_m.select_action(batch_m))
+    assert_same_scene(policy_mm, batch_mm, batch_m, policy_m)
     with pytest.raises(ValueError, match=r"depth_unit='m' \(from --policy.depth_unit or a checkpoint's config\), but LeRobot's reader returns this dataset's depth in 'mm'"):
         build(in_mm, depth_unit="m")
 
@@ -306,3 +316,41 @@ def test_model_card_names_the_paper_row_and_eval_command(dataset, monkeypatch):
     assert "| 90 | 10 | 20 | 90 | 0 | 80 |" in text  # the paper's masked-reconstruction row of Table I
     assert "lerobot-eval --policy.path=" in text and "--env.type=robosuite_drawer" in text
     assert {"peract3d", "extra", "robotics"} <= set(card.data.tags)
+
+
+def test_upgraded_legacy_checkpoint_acts_as_before(tmp_path):
+    """A checkpoint in the two-channel coarse-head layout (its occupancy row second, the scorer's outputs
+    interleaved, a `decoder` field) is refused with the fix named, and after upgrade_checkpoint loads and acts
+    exactly as the policy it came from."""
+    from lerobot.configs.policies import PreTrainedConfig
+    from safetensors.torch import load_file, save_file
+
+    from lerobot_peract3d import upgrade_checkpoint
+
+    torch.manual_seed(0)
+    policy = PerAct3DPolicy(PerAct3DConfig(**TINY_POLICY)).eval()
+    batch = to_policy_batch([frame(seed=0), frame(box_centre=(0.1, -0.1, 0.95), seed=1)])
+    want = policy.select_action(batch)
+    folder = tmp_path / "legacy"
+    policy.save_pretrained(folder)
+    weights = load_file(folder / "model.safetensors")
+    head, scorer = "model.coarse_head", "model.coarse_dynamic"
+    weights[f"{head}.weight"] = torch.cat([torch.randn_like(weights[f"{head}.weight"]), weights[f"{head}.weight"]])
+    weights[f"{head}.bias"] = torch.cat([torch.randn(1), weights[f"{head}.bias"]])
+    for name in ("weight", "bias"):
+        w = weights[f"{scorer}.{name}"]
+        weights[f"{scorer}.{name}"] = torch.stack([torch.randn_like(w), w], 1).flatten(0, 1)  # (2d, ...) interleaved
+    save_file(weights, folder / "model.safetensors")
+    config = json.loads((folder / "config.json").read_text())
+    (folder / "config.json").write_text(json.dumps({**config, "decoder": "local"}))
+    with pytest.raises(Exception, match="decoder"):
+        PreTrainedConfig.from_pretrained(folder)
+    assert upgrade_checkpoint.main([str(folder)]) == 0
+    assert not upgrade_checkpoint.upgrade(folder)  # already current
+    loaded = PerAct3DPolicy.from_pretrained(folder).eval()
+    assert torch.equal(loaded.select_action(batch), want)
+    query = tmp_path / "query"
+    policy.save_pretrained(query)
+    (query / "config.json").write_text(json.dumps({**config, "decoder": "query"}))
+    with pytest.raises(upgrade_checkpoint.UpgradeError, match="decoder='query'"):
+        upgrade_checkpoint.upgrade(query)

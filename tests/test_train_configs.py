@@ -106,7 +106,7 @@ def test_configs_lr_schedule_spans_the_run_and_bad_fields_are_refused():
             assert lrs[0] < 0.1 * p.optimizer_lr, name  # warm-up starts at peak / (warm-up steps + 1)
             assert max(lrs) == pytest.approx(p.optimizer_lr, rel=0.02), name
             assert lrs[-1] == pytest.approx(p.scheduler_decay_lr, rel=0.05), (name, steps)  # decayed at the end
-    for bad, field in (("--policy.mask_scope=everything", "mask_scope"), ("--policy.decoder=dense", "decoder"),
+    for bad, field in (("--policy.mask_scope=everything", "mask_scope"),
                        ("--policy.aug_color_prob=1.5", "aug_color_prob"),
                        ("--policy.aug_finger_m=0.05", "aug_finger_m"),
                        ("--policy.translation_window_cm=20", "translation_window_cm")):
