@@ -52,7 +52,7 @@ SELECTION_CHECKPOINTS = 2  # checkpoints per row scored on the training episodes
 EVAL_SEED = 1000  # lerobot-eval's --seed: episode i of a cell has seed EVAL_SEED_OFFSET + EVAL_SEED + i
 
 
-def main(argv=None) -> int:
+def parse_args(argv) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.table1", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--budget", type=float, default=1.0, help="scales training steps and episodes (1 = full run)")
@@ -73,124 +73,164 @@ def main(argv=None) -> int:
                          "its evaluations go to their own folders, the trainings are shared")
     ap.add_argument("--train-arg", action="append", default=[], metavar="KEY=VALUE",
                     help="override a policy config field in every training, e.g. aug_color_prob=0.5 (repeatable)")
-    args = ap.parse_args(argv)
-    recipes = {row: training_recipe(ROWS[row][0], args.data, args.train_arg) for row in args.rows}
-    start = time.perf_counter()
-    eval_episodes = args.eval_episodes or max(2, round(25 * args.budget))
-    select_episodes = max(2, round(DEMOS * args.budget))
-    out = args.out / f"budget_{args.budget:g}"
+    return ap.parse_args(argv)
 
-    record_demos(args.data, REPO_ID, TRAIN_SEED, DEMOS, args.drawer, args.frames, out / "record.log")
-    from conversion.reader import recorded_seeds
-    from conversion.reader import frame_selection
 
-    if frame_selection(args.data) != (args.frames, DEMO_AUGMENTATION_EVERY):
-        raise RuntimeError(f"{args.data} was recorded with frames {frame_selection(args.data)}, not --frames "
-                           f"{args.frames} --every {DEMO_AUGMENTATION_EVERY}: remove it, pass another --data, or "
-                           "pass the --frames it was recorded with")
+class Run:
+    """One table1 run: its arguments, sizes and the slots its CLI steps share. Every training, evaluation and
+    scoring step takes a slot (one core each with --jobs 2) and the rows run in threads, so the cores stay busy:
+    while a row trains, the rows trained before it are evaluated."""
 
-    check_demo_drawers(args.data, args.drawer)
-    train_seeds = recorded_seeds(args.data)
-    record_demos(VALIDATION_DATA, "local/validation", VALIDATION_SEED, VALIDATION_DEMOS)
+    def __init__(self, args: argparse.Namespace):
+        self.args = args
+        self.recipes = {row: training_recipe(ROWS[row][0], args.data, args.train_arg) for row in args.rows}
+        self.eval_episodes = args.eval_episodes or max(2, round(25 * args.budget))
+        self.select_episodes = max(2, round(DEMOS * args.budget))
+        self.out = args.out / f"budget_{args.budget:g}"
+        self.policy_args = tuple(args.policy_arg)
+        self.tag = "".join(f"_{a}" for a in self.policy_args)  # evaluations with other policy args: other folders
+        self.slots = threading.Semaphore(args.jobs)
+        self.threads = 1 if args.jobs > 1 else None
+        self.train_seeds: list[int] = []
 
-    results = {}
-    policy_args = tuple(args.policy_arg)
-    tag = "".join(f"_{a}" for a in policy_args)  # evaluations with other policy args go to other folders
-    # every training, evaluation and scoring step takes a slot (one core each with --jobs 2) and the rows run
-    # in threads, so the cores stay busy: while a row trains, the rows trained before it are evaluated
-    slots = threading.Semaphore(args.jobs)
-    threads = 1 if args.jobs > 1 else None
+    def evaluate(self, checkpoint: Path, condition: str, episodes: int, folder: Path, **kw) -> list[bool]:
+        return evaluate(checkpoint, condition, episodes, folder.with_name(folder.name + self.tag),
+                        threads=self.threads, policy_args=self.policy_args, slots=self.slots, **kw)
 
-    def step_eval(checkpoint: Path, condition: str, episodes: int, folder: Path, **kw) -> list[bool]:
-        return evaluate(checkpoint, condition, episodes, folder.with_name(folder.name + tag), threads=threads,
-                        policy_args=policy_args, slots=slots, **kw)
+    def prepare_data(self) -> None:
+        """The 10 training demos (recorded unless there, checked for the frames and drawers the command says) and
+        the validation demos."""
+        from conversion.reader import frame_selection, recorded_seeds
 
-    def train_and_evaluate_row(row: str) -> None:
-        config_path, paper = ROWS[row]
-        stem = Path(config_path).stem
-        steps = max(10, round(recipes[row].steps * args.budget))
-        train_dir = out / stem / "train"
+        args = self.args
+        record_demos(args.data, REPO_ID, TRAIN_SEED, DEMOS, args.drawer, args.frames, self.out / "record.log")
+        if frame_selection(args.data) != (args.frames, DEMO_AUGMENTATION_EVERY):
+            raise RuntimeError(f"{args.data} was recorded with frames {frame_selection(args.data)}, not --frames "
+                               f"{args.frames} --every {DEMO_AUGMENTATION_EVERY}: remove it, pass another --data, or "
+                               "pass the --frames it was recorded with")
+        check_demo_drawers(args.data, args.drawer)
+        self.train_seeds = recorded_seeds(args.data)
+        record_demos(VALIDATION_DATA, "local/validation", VALIDATION_SEED, VALIDATION_DEMOS)
+
+    def train_row(self, row: str) -> tuple[Path, int]:
+        """The row's training (reused if it ran with the row's recipe): (its folder, its steps)."""
+        config_path = ROWS[row][0]
+        steps = max(10, round(self.recipes[row].steps * self.args.budget))
+        train_dir = self.out / Path(config_path).stem / "train"
         if not (train_dir / "checkpoints" / f"{steps:06d}").is_dir():
             if train_dir.exists():
                 raise RuntimeError(f"{train_dir} holds an unfinished run: remove it or resume it with lerobot-train")
-            run([str(BIN / "lerobot-train"), f"--config_path={config_path}", f"--dataset.root={args.data}",
+            run([str(BIN / "lerobot-train"), f"--config_path={config_path}", f"--dataset.root={self.args.data}",
                  f"--dataset.repo_id={REPO_ID}", f"--steps={steps}",
                  f"--save_freq={max(5, steps // SELECTION_CHECKPOINTS)}", f"--output_dir={train_dir}"]
-                + [f"--policy.{a}" for a in args.train_arg], train_dir.with_suffix(".log"), threads, slots)
-        check_trained_with(train_dir / "checkpoints" / f"{steps:06d}", recipes[row])
-        # the paper's model selection: best success on the training episodes
+                + [f"--policy.{a}" for a in self.args.train_arg], train_dir.with_suffix(".log"), self.threads,
+                self.slots)
+        check_trained_with(train_dir / "checkpoints" / f"{steps:06d}", self.recipes[row])
+        return train_dir, steps
+
+    def select_checkpoint(self, row: str, train_dir: Path) -> list[tuple[int, int, Path]]:
+        """The paper's model selection: (success on the training episodes, step, folder) of each checkpoint, the
+        chosen one (best success, the later on ties) first."""
+        stem = train_dir.parent.name
         candidates = sorted(p for p in (train_dir / "checkpoints").iterdir() if p.name.isdigit())
         with ThreadPoolExecutor(len(candidates)) as pool:  # each lerobot-eval is its own process, in a slot
-            runs = [pool.submit(step_eval, ckpt / "pretrained_model", "open_drawer", select_episodes,
-                                out / stem / f"select_{ckpt.name}", seed=train_seeds[0], seed_offset=0)
+            runs = [pool.submit(self.evaluate, ckpt / "pretrained_model", "open_drawer", self.select_episodes,
+                                self.out / stem / f"select_{ckpt.name}", seed=self.train_seeds[0], seed_offset=0)
                     for ckpt in candidates]
-        scored = [(sum(r.result()), int(ckpt.name), ckpt) for r, ckpt in zip(runs, candidates)]
-        best_success, best_step, best = max(scored)
-        print(f"{row}: checkpoint step {best_step} chosen, {best_success}/{select_episodes} on training episodes "
-              f"(of {[(s, n) for n, s, _ in scored]})", flush=True)
-        # reported, not used: the checkpoint the validation seeds would pick, by closed-loop success on their
-        # cabinet poses (as many episodes as the selection), then by the offline keyframe error on their demos
+        scored = sorted(((sum(r.result()), int(ckpt.name), ckpt) for r, ckpt in zip(runs, candidates)), reverse=True)
+        best_success, best_step, _ = scored[0]
+        print(f"{row}: checkpoint step {best_step} chosen, {best_success}/{self.select_episodes} on training "
+              f"episodes (of {[(s, n) for n, s, _ in sorted(scored, key=lambda x: x[1])]})", flush=True)
+        return scored
+
+    def validation_pick(self, row: str, scored: list[tuple[int, int, Path]]) -> tuple[int, dict]:
+        """Reported, not used: the checkpoint the validation seeds would pick, by closed-loop success on their
+        cabinet poses (as many episodes as the selection), then by the offline keyframe error on their demos."""
+        stem = scored[0][2].parents[1].parent.name
         with ThreadPoolExecutor(len(scored)) as pool:
-            val_runs = [pool.submit(step_eval, ckpt / "pretrained_model", "open_drawer", select_episodes,
-                                    out / stem / f"validation_success_{ckpt.name}", seed=VALIDATION_SEED,
+            val_runs = [pool.submit(self.evaluate, ckpt / "pretrained_model", "open_drawer", self.select_episodes,
+                                    self.out / stem / f"validation_success_{ckpt.name}", seed=VALIDATION_SEED,
                                     seed_offset=0) for _, _, ckpt in scored]
         validation = {}
         for (_, n, ckpt), val_run in zip(scored, val_runs):
-            js = out / stem / f"validation_{ckpt.name}{tag}.json"
+            js = self.out / stem / f"validation_{ckpt.name}{self.tag}.json"
             if not js.is_file():
                 run([sys.executable, "-m", "benchmarks.generalization", "--checkpoint", str(ckpt / "pretrained_model"),
-                     "--json", str(js), "--train-data", str(args.data)] + [f"--policy-arg={a}" for a in policy_args],
-                    js.with_suffix(".log"), threads, slots)
+                     "--json", str(js), "--train-data", str(self.args.data)]
+                    + [f"--policy-arg={a}" for a in self.policy_args], js.with_suffix(".log"), self.threads, self.slots)
             validation[n] = {**json.loads(js.read_text())["all"], "successes": sum(val_run.result()),
-                             "episodes": select_episodes}
-        val_pick = max(validation, key=lambda n: (validation[n]["successes"], -validation[n]["position_cm_median"], n))
-        print(f"{row}: the validation seeds would pick step {val_pick} ("
+                             "episodes": self.select_episodes}
+        pick = max(validation, key=lambda n: (validation[n]["successes"], -validation[n]["position_cm_median"], n))
+        print(f"{row}: the validation seeds would pick step {pick} ("
               + ", ".join(f"{n}: {v['successes']}/{v['episodes']}, {v['position_cm_median']:.1f} cm"
                           for n, v in validation.items()) + ")", flush=True)
+        return pick, validation
+
+    def evaluate_cells(self, row: str, checkpoint: Path) -> tuple[dict, dict]:
+        """Table I's cells of one row: success per condition on the evaluation seeds, with Wilson intervals."""
+        stem, paper = Path(ROWS[row][0]).stem, ROWS[row][1]
+        with ThreadPoolExecutor(len(self.args.conditions)) as pool:
+            runs = {c: pool.submit(self.evaluate, checkpoint / "pretrained_model", c, self.eval_episodes,
+                                   self.out / stem / f"eval_{c}", seed=EVAL_SEED) for c in self.args.conditions}
         cells, by_condition = {}, {}
-        with ThreadPoolExecutor(len(args.conditions)) as pool:
-            runs = {c: pool.submit(step_eval, best / "pretrained_model", c, eval_episodes, out / stem / f"eval_{c}",
-                                   seed=EVAL_SEED) for c in args.conditions}
-        for condition in args.conditions:
+        for condition in self.args.conditions:
             ok = by_condition[condition] = runs[condition].result()
             lo, hi = wilson(sum(ok), len(ok))
             cells[condition] = {"successes": sum(ok), "episodes": len(ok), "pc_success": 100 * sum(ok) / len(ok),
                                 "wilson95": [round(lo, 1), round(hi, 1)],
                                 "paper": paper[CONDITIONS.index(condition)]}
-        results[row] = {"config": config_path, "steps": steps, "chosen_step": best_step,
-                        "selection": {str(n): s for s, n, _ in scored}, "validation_pick": val_pick,
-                        "validation": {str(n): v for n, v in validation.items()}, "cells": cells,
-                        "per_drawer": per_drawer(by_condition, EVAL_SEED_OFFSET + EVAL_SEED)}
+        return cells, by_condition
 
-    failures = {}
+    def row(self, row: str) -> dict:
+        train_dir, steps = self.train_row(row)
+        scored = self.select_checkpoint(row, train_dir)
+        pick, validation = self.validation_pick(row, scored)
+        cells, by_condition = self.evaluate_cells(row, scored[0][2])
+        return {"config": ROWS[row][0], "steps": steps, "chosen_step": scored[0][1],
+                "selection": {str(n): s for s, n, _ in sorted(scored, key=lambda x: x[1])}, "validation_pick": pick,
+                "validation": {str(n): v for n, v in validation.items()}, "cells": cells,
+                "per_drawer": per_drawer(by_condition, EVAL_SEED_OFFSET + EVAL_SEED)}
 
-    def row_job(row: str) -> None:
-        try:
-            train_and_evaluate_row(row)
-        except Exception as e:  # reported below, after the other rows finish
-            failures[row] = e
+    def rows_in_threads(self) -> dict:
+        results, failures = {}, {}
 
-    jobs = [threading.Thread(target=row_job, args=(row,)) for row in args.rows]
-    for job in jobs:  # a row asks for evaluation slots only after its training, so trainings go first
-        job.start()
-    for job in jobs:
-        job.join()
-    if failures:
-        raise RuntimeError("table1 failed for " + "; ".join(f"{row}: {e}" for row, e in failures.items()))
-    results = {row: results[row] for row in args.rows}
+        def job(row: str) -> None:
+            try:
+                results[row] = self.row(row)
+            except Exception as e:  # reported below, after the other rows finish
+                failures[row] = e
 
-    table = markdown(results, args.conditions)
-    print("\n" + table)
-    summary = {"budget": args.budget, "policy_args": list(policy_args), "train_args": list(args.train_arg),
-               "eval_episodes_per_cell": eval_episodes, "train_seeds": train_seeds, "selection_episodes": select_episodes,
-               "seconds": round(time.perf_counter() - start), "rows": results}
-    out.mkdir(parents=True, exist_ok=True)
-    written = [out / f"table1{tag}.{ext}" for ext in ("json", "md", "png")]
-    written[0].write_text(json.dumps(summary, indent=2))
-    written[1].write_text(table + "\n")
-    plot(results, args.conditions, written[2])
-    print(f"\nwrote {', '.join(map(str, written))} "
-          f"({summary['seconds']} s)")
+        threads = [threading.Thread(target=job, args=(row,)) for row in self.args.rows]
+        for thread in threads:  # a row asks for evaluation slots only after its training, so trainings go first
+            thread.start()
+        for thread in threads:
+            thread.join()
+        if failures:
+            raise RuntimeError("table1 failed for " + "; ".join(f"{row}: {e}" for row, e in failures.items()))
+        return {row: results[row] for row in self.args.rows}
+
+    def write_outputs(self, results: dict, seconds: float) -> list[Path]:
+        table = markdown(results, self.args.conditions)
+        print("\n" + table)
+        summary = {"budget": self.args.budget, "policy_args": list(self.policy_args),
+                   "train_args": list(self.args.train_arg), "eval_episodes_per_cell": self.eval_episodes,
+                   "train_seeds": self.train_seeds, "selection_episodes": self.select_episodes,
+                   "seconds": round(seconds), "rows": results}
+        self.out.mkdir(parents=True, exist_ok=True)
+        written = [self.out / f"table1{self.tag}.{ext}" for ext in ("json", "md", "png")]
+        written[0].write_text(json.dumps(summary, indent=2))
+        written[1].write_text(table + "\n")
+        plot(results, self.args.conditions, written[2])
+        return written
+
+
+def main(argv=None) -> int:
+    start = time.perf_counter()
+    table = Run(parse_args(argv))
+    table.prepare_data()
+    results = table.rows_in_threads()
+    written = table.write_outputs(results, time.perf_counter() - start)
+    print(f"\nwrote {', '.join(map(str, written))} ({time.perf_counter() - start:.0f} s)")
     return 0
 
 

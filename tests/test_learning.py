@@ -35,7 +35,7 @@ STEPS = 120
 LEARNING_POLICY = dict(device="cpu", voxel_size=GRID, patch_size=5, token_dim=64, num_latents=32, latent_dim=64,
                        self_attn_layers=2, self_heads=4, self_dim_head=32, cross_dim_head=64, decoder_dim_head=32,
                        head_hidden_dim=128, reconstruction="full", augment=False, input_dropout=0.0,
-                       attn_dropout=0.0)
+                       attn_dropout=0.0, inference_shifts=1, translation_window_cm=0.0)  # the argmax voxel's centre
 # measured on seeds 8, 9 (1 thread): F1 0.002 at init -> 0.776 after 120 steps (0.767 on an earlier, longer recording)
 F1_FLOOR = 0.6
 F1_GAIN = 0.5

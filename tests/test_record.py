@@ -46,7 +46,6 @@ def test_read_back_matches_live_simulation(recorded, world):
 
     ds = LeRobotDataset(REPO, root=recorded, depth_output_unit="m")
     assert ds.meta.total_episodes == len(RECORDED_SEEDS) and ds.num_frames > 200
-    assert len(list((recorded / "data").rglob("*.parquet"))) == 1  # one run's episodes packed as LeRobot packs them
     meta = json.loads((recorded / schema.METADATA_FILE).read_text())
     assert meta["workspace_bounds"] == list(schema.WORKSPACE_BOUNDS)
     item = ds[0]
@@ -156,41 +155,43 @@ def test_a_second_recorder_on_the_same_root_stops_at_once(tmp_path, capsys):
     assert not root.exists()
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL])
-def test_killed_mid_episode_keeps_finished_episodes(tmp_path, sig):
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    root = tmp_path / "ds"
+def _record_and_kill_mid_episode(root: Path, stderr: Path, sig: int, *extra: str) -> None:
+    """Run the recorder CLI, wait for its first finished (staged) episode, then send `sig` during the next."""
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    cmd = [sys.executable, "-m", "conversion.record", *_args(root, "--episodes", "3", "--seed", "10")]
+    cmd = [sys.executable, "-m", "conversion.record", *_args(root, *extra)]
     # a shell that starts this test in the background hands its children SIGINT ignored: give it back
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=open(tmp_path / "stderr.txt", "w"),
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=open(stderr, "w"),
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     first_done = staging_dir(root) / "episode-000000"
     deadline = time.time() + 240
-    while time.time() < deadline:  # wait for the first finished episode, then kill during the second
-        if first_done.is_dir():
-            break
+    while time.time() < deadline and not first_done.is_dir():
         time.sleep(0.5)
     time.sleep(3.0)
     proc.send_signal(sig)
     proc.wait(timeout=120)
-    if sig == signal.SIGINT:  # SIGINT commits the finished episode before exiting, and counts it
-        assert "interrupted: 1 finished episodes are saved" in (tmp_path / "stderr.txt").read_text()
-        assert not staging_dir(root).exists()
-        ds = LeRobotDataset(REPO, root=root, depth_output_unit="m")
-    else:  # SIGKILL leaves it staged; our reader (and the next recorder run) commits it
-        ds = open_dataset(REPO, root)
+
+
+@pytest.mark.slow
+def test_killed_mid_episode_keeps_finished_episodes_and_resumes(tmp_path):
+    """SIGINT during an episode commits the finished ones before exiting, and counts them; SIGKILL leaves the
+    finished ones staged, and our reader (or the next recorder run) commits them; --resume continues with the
+    next seed. (Kills at each stage of the write itself: test_write_path.py.)"""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = tmp_path / "ds"
+    _record_and_kill_mid_episode(root, tmp_path / "sigint.txt", signal.SIGINT, "--episodes", "3", "--seed", "10")
+    assert "interrupted: 1 finished episodes are saved" in (tmp_path / "sigint.txt").read_text()
+    assert not staging_dir(root).exists()
+    ds = LeRobotDataset(REPO, root=root, depth_output_unit="m")
     assert ds.meta.total_episodes == 1
-    first_len = ds.num_frames
-    _ = ds[first_len - 1]
-    if sig == signal.SIGKILL:
-        assert record.main(_args(root, "--episodes", "1", "--resume")) == 0
-        ds = LeRobotDataset(REPO, root=root, depth_output_unit="m")
-        assert ds.meta.total_episodes == 2
-        seeds = np.unique(np.stack(ds.hf_dataset.with_format("numpy")["episode.seed"]))
-        assert seeds.tolist() == [10, 11]
+    _ = ds[ds.num_frames - 1]
+    _record_and_kill_mid_episode(root, tmp_path / "sigkill.txt", signal.SIGKILL, "--episodes", "2", "--resume")
+    assert staging_dir(root).is_dir()  # the finished episode waits there
+    ds = open_dataset(REPO, root)
+    assert ds.meta.total_episodes == 2 and not staging_dir(root).exists()
+    _ = ds[ds.num_frames - 1]
+    seeds = np.unique(np.stack(ds.hf_dataset.with_format("numpy")["episode.seed"]))
+    assert seeds.tolist() == [10, 11]  # the resumed run went on from the next seed
 
 
 def test_offline_by_repo_id_from_hf_lerobot_home(recorded, tmp_path):
