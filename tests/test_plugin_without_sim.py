@@ -4,8 +4,10 @@ discovers `peract3d`, and the policy trains a step and acts, with robosuite, muj
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 BLOCKED = ("robosuite", "mujoco", "h5py")
+TESTS = str(Path(__file__).resolve().parent)  # for the synthetic scene
 
 PROGRAM = textwrap.dedent(f"""
     import importlib.abc, sys
@@ -17,6 +19,7 @@ PROGRAM = textwrap.dedent(f"""
             return None
 
     sys.meta_path.insert(0, NoSimulator())
+    sys.path.insert(0, {TESTS!r})
 
     import torch
     from lerobot.configs.policies import PreTrainedConfig
