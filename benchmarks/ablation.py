@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import shutil
 import sys
 import threading
 import time
@@ -36,6 +37,7 @@ from benchmarks.common import (
     record_demos, run, training_recipe,
 )
 from benchmarks.table1 import ROWS
+from lerobot_peract3d.upgrade_checkpoint import upgrade
 from lerobot_peract3d.schema import CONDITIONS
 
 BASELINE = "PerAct"
@@ -127,8 +129,9 @@ def run_cell(cell: Cell, args: argparse.Namespace, slots: threading.Semaphore) -
     start = time.perf_counter()
     train_seconds = None
     if not last.is_dir():
-        if train_dir.exists():
-            raise RuntimeError(f"{train_dir} holds an unfinished run: remove it or resume it with lerobot-train")
+        if train_dir.exists():  # a cell cut off mid-training (it saves its last step only): train it again
+            print(f"{train_dir}: unfinished training, started again", flush=True)
+            shutil.rmtree(train_dir)
         run([str(BIN / "lerobot-train"), f"--config_path={config}", f"--dataset.root={setting.data()}",
              f"--dataset.repo_id={REPO_ID}", f"--steps={steps}", f"--save_freq={steps}", f"--seed={cell.seed}",
              f"--output_dir={train_dir}"] + [f"--policy.{a}" for a in extra],
@@ -136,6 +139,7 @@ def run_cell(cell: Cell, args: argparse.Namespace, slots: threading.Semaphore) -
         train_seconds = time.perf_counter() - start
     check_trained_with(last, recipe)
     model = last / "pretrained_model"
+    upgrade(model)  # a training of the code with the query decoder's two-channel head (a no-op otherwise)
     trained_seed = json.loads((model / "train_config.json").read_text())["seed"]
     if trained_seed != cell.seed:
         raise RuntimeError(f"{model} was trained with seed {trained_seed}, not {cell.seed}: remove its run")
