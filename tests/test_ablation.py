@@ -1,0 +1,48 @@
+"""benchmarks.ablation's statistics on made-up cells: the paired difference, its bootstrap interval and the seed
+count, and the report's tables. (The cells themselves are real trainings: python -m benchmarks.ablation.)"""
+
+import math
+
+import numpy as np
+import pytest
+
+from benchmarks import ablation
+from lerobot_peract3d.schema import CONDITIONS
+
+
+def cell(setting: str, row: str, seed: int, successes_per_condition: int, episodes: int = 10) -> dict:
+    ok = [i < successes_per_condition for i in range(episodes)]
+    return {"setting": setting, "row": row, "seed": seed, "steps": 2500, "train_seconds": 60.0, "cell_seconds": 90.0,
+            "successes": {c: list(ok) for c in CONDITIONS}, "reconstruction_quality": {"reconstruction": "none"}}
+
+
+def test_paired_difference_interval_and_seed_count():
+    rng = np.random.default_rng(0)
+    baseline = np.zeros((3, 60))
+    same = ablation.paired_difference(baseline, baseline, rng)
+    assert same["mean_points"] == 0 and same["ci95"] == [0.0, 0.0] and same["seeds_for_5_points"] is None
+    better = baseline.copy()
+    better[:, :6] = 1  # +10 points on every seed
+    res = ablation.paired_difference(better, baseline, rng)
+    assert res["mean_points"] == pytest.approx(10) and res["per_seed_points"] == pytest.approx([10, 10, 10])
+    assert 0 < res["ci95"][0] <= 10 <= res["ci95"][1]  # episodes resampled: an interval around the mean
+    spread = baseline.copy()
+    spread[0, :12], spread[1, :6] = 1, 1  # per seed +20, +10, 0 points: sd 10
+    res = ablation.paired_difference(spread, baseline, rng)
+    assert res["per_seed_sd_points"] == pytest.approx(10)
+    assert res["seeds_for_5_points"] == math.ceil(((1.959964 + 0.841621) * 10 / 5) ** 2)  # 32
+    assert res["ci95"][0] < res["mean_points"] < res["ci95"][1]
+
+
+def test_summary_pairs_rows_by_seed_and_the_report_shows_every_cell(tmp_path):
+    cells = [cell("paper", "PerAct", s, 7) for s in (1000, 1001)]
+    cells += [cell("paper", "w/ Masked Reconstruction", s, 8) for s in (1000, 1001, 1002)]  # a seed PerAct lacks
+    summary = ablation.summarize(cells, list(CONDITIONS))["paper"]
+    assert summary["rows"]["PerAct"]["mean"] == pytest.approx(70)
+    assert summary["rows"]["w/ Masked Reconstruction"]["seeds"] == [1000, 1001, 1002]
+    paired = summary["paired"]["w/ Masked Reconstruction"]
+    assert paired["seeds"] == [1000, 1001] and paired["mean_points"] == pytest.approx(10)
+    text = ablation.markdown(cells, {"paper": summary}, list(CONDITIONS), 10)
+    assert text.count("| paper |") == len(cells) and "+10.0 points" in text
+    ablation.plot({"paper": summary}, tmp_path / "ablation.png")
+    assert (tmp_path / "ablation.png").stat().st_size > 1000
