@@ -109,18 +109,23 @@ def committed_cell(cell: Cell, episodes: int, conditions: list[str]) -> dict | N
             "reconstruction_quality": {"note": "checkpoint not kept"}}
 
 
+def holds_episodes(cell_result: dict, args: argparse.Namespace) -> bool:
+    """A finished cell has --episodes episodes of every condition asked for."""
+    return all(len(cell_result["successes"].get(c, [])) == args.episodes for c in args.conditions)
+
+
 def run_cell(cell: Cell, args: argparse.Namespace, slots: threading.Semaphore) -> dict:
     """Train, evaluate and score one cell (each step reused when done); its results as a dict."""
     setting = SETTINGS[cell.setting]
     steps = max(10, round(setting.steps * args.budget))
     if args.budget == 1 and (done := committed_cell(cell, args.episodes, args.conditions)) is not None:
         return done
-    result_json = cell.folder(args.out) / "cell.json"
+    folder = cell.folder(args.out)
+    result_json = folder / "cell.json"
     if result_json.is_file():
         done = json.loads(result_json.read_text())
-        if done["steps"] == steps and all(len(done["successes"].get(c, [])) == args.episodes for c in args.conditions):
+        if done["steps"] == steps and holds_episodes(done, args):
             return done
-    folder = cell.folder(args.out)
     config = ROWS[cell.row][0]
     extra = train_args(setting, steps)
     recipe = training_recipe(config, setting.data(), extra)
@@ -165,7 +170,7 @@ def finished_cells(args: argparse.Namespace) -> list[dict]:
     cells = []
     for path in sorted(args.out.glob("*/*/seed*/cell.json")):
         c = json.loads(path.read_text())
-        if all(len(c["successes"].get(k, [])) == args.episodes for k in args.conditions):
+        if holds_episodes(c, args):
             cells.append({**c, "successes": {k: c["successes"][k] for k in args.conditions}})
     if args.budget == 1:
         for seed in COMMITTED_RECIPE_CELLS:
