@@ -2,6 +2,7 @@
 
     python -m benchmarks.ablation --settings three_demos --seeds 1000 1001 1002     # one setting, 9 cells
     python -m benchmarks.ablation --settings paper recipe three_demos --jobs 2       # the whole grid
+    python -m benchmarks.ablation --report-only --report docs/results/ablation      # the report of what finished
 
 A cell is one real `lerobot-train` of a row's `configs/` file with the setting's policy fields and training seed,
 then `lerobot-eval` of its last checkpoint on every condition, on the validation seeds (`--episodes` from 1000,
@@ -44,6 +45,9 @@ BASELINE = "PerAct"
 MODES = {"PerAct": "none", "w/ Full Reconstruction": "full", "w/ Masked Reconstruction": "masked"}
 SUMMARY_EFFECT_POINTS = 5.0  # the difference whose seed count the report gives
 BOOTSTRAP_DRAWS = 10_000
+# docs/results/decision_rules/decision_rule_ablation.txt, written before the grid ran
+SEEDS_TO_READ = 3  # a setting is read only once every row has this many training seeds
+SATURATED_PCT = 95.0  # every row's mean at or above it: no row can pull ahead
 
 
 @dataclass(frozen=True)
@@ -224,8 +228,24 @@ def summarize(cells: list[dict], conditions: list[str]) -> dict:
                 entry["paired"][r] = {"seeds": common, **paired_difference(
                     success_matrix(cells, setting, r, common, conditions),
                     success_matrix(cells, setting, BASELINE, common, conditions), rng)}
+        entry["reading"] = reading(entry)
         out[setting] = entry
     return out
+
+
+def reading(entry: dict) -> dict:
+    """The decision rule applied to one setting's summary: 'partial' (too few seeds, nothing is read),
+    'saturated', or per reconstruction row 'helps' / 'hurts' / 'no difference we can detect' by its interval."""
+    rows = entry["rows"]
+    if any(len(rows.get(r, {}).get("seeds", [])) < SEEDS_TO_READ for r in MODES):
+        return {"status": "partial", "rows": {}}
+    if all(v["mean"] >= SATURATED_PCT for v in rows.values()):
+        return {"status": "saturated", "rows": {}}
+    verdicts = {}
+    for r, p in entry["paired"].items():
+        low, high = p["ci95"]
+        verdicts[r] = "helps" if low > 0 else "hurts" if high < 0 else "no difference we can detect"
+    return {"status": "read", "rows": verdicts}
 
 
 def markdown(cells: list[dict], summary: dict, conditions: list[str], episodes: int) -> str:
@@ -247,6 +267,13 @@ def markdown(cells: list[dict], summary: dict, conditions: list[str], episodes: 
               "(points; 95% bootstrap interval over training seeds and paired episodes).", ""]
     for setting, entry in summary.items():
         lines += [f"**{setting}**: {entry['description']}", ""]
+        read = entry["reading"]
+        if read["status"] == "partial":
+            lines.append(f"- by the rule: partial (fewer than {SEEDS_TO_READ} seeds of some row), nothing is read yet")
+        elif read["status"] == "saturated":
+            lines.append(f"- by the rule: saturated (every row >= {SATURATED_PCT:g}%), no row can pull ahead")
+        else:
+            lines += [f"- by the rule: {r} {v}" for r, v in read["rows"].items()]
         for r, v in entry["rows"].items():
             lines.append(f"- {r}: mean {v['mean']:.1f}% over seeds {v['seeds']} (range {v['min']:.1f}-{v['max']:.1f})")
         for r, p in entry["paired"].items():
@@ -311,11 +338,16 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=Path("outputs/ablation"))
     ap.add_argument("--report", type=Path, default=Path("outputs/ablation/ablation"),
                     help="path stem of the report (.json, .md, .png)")
+    ap.add_argument("--report-only", action="store_true",
+                    help="rewrite the report from the finished cells under --out and run nothing")
     args = ap.parse_args(argv)
     if args.episodes > VALIDATION_DEMOS * 2:
         ap.error(f"--episodes {args.episodes}: the validation seeds hold {2 * VALIDATION_DEMOS} episodes")
     if BASELINE not in args.rows:
         ap.error(f"--rows must include {BASELINE}: the differences are paired against it")
+    if args.report_only:
+        write_report(finished_cells(args), args)
+        return 0
     for name in args.settings:
         s = SETTINGS[name]
         record_demos(s.data(), REPO_ID, TRAIN_SEED, s.demos, "cycle", log=args.out / f"record_{s.demos}.log")

@@ -46,3 +46,24 @@ def test_summary_pairs_rows_by_seed_and_the_report_shows_every_cell(tmp_path):
     assert text.count("| paper |") == len(cells) and "+10.0 points" in text
     ablation.plot({"paper": summary}, tmp_path / "ablation.png")
     assert (tmp_path / "ablation.png").stat().st_size > 1000
+
+
+def test_reading_follows_the_rule():
+    """Partial below 3 seeds of every row; saturated when every row is at 95% or more; otherwise each
+    reconstruction row by its interval: above 0 helps, below 0 hurts, across 0 no detectable difference."""
+    conditions = list(CONDITIONS)
+
+    def read(per_row: dict[str, list[int]]) -> dict:
+        cells = [cell("paper", row, 1000 + i, k) for row, ks in per_row.items() for i, k in enumerate(ks)]
+        return ablation.summarize(cells, conditions)["paper"]["reading"]
+
+    assert read({"PerAct": [7, 7], "w/ Full Reconstruction": [7, 7, 7], "w/ Masked Reconstruction": [7, 7, 7]}) \
+        == {"status": "partial", "rows": {}}
+    assert read({r: [10, 10, 10] for r in ablation.MODES})["status"] == "saturated"
+    res = read({"PerAct": [5, 5, 5], "w/ Full Reconstruction": [5, 5, 5], "w/ Masked Reconstruction": [8, 8, 8]})
+    assert res == {"status": "read", "rows": {"w/ Full Reconstruction": "no difference we can detect",
+                                              "w/ Masked Reconstruction": "helps"}}
+    res = read({"PerAct": [8, 8, 8], "w/ Full Reconstruction": [2, 2, 2], "w/ Masked Reconstruction": [8, 7, 9]})
+    assert res["rows"] == {"w/ Full Reconstruction": "hurts", "w/ Masked Reconstruction": "no difference we can detect"}
+    summary = {"paper": ablation.summarize([cell("paper", r, 1000, 7) for r in ablation.MODES], conditions)["paper"]}
+    assert "by the rule: partial" in ablation.markdown([], summary, conditions, 10)
