@@ -294,10 +294,16 @@ def plot(summary: dict, path: Path) -> None:
     fig, ax = plt.subplots(figsize=(9, 4))
     ticks, labels = [], []
     for i, (setting, entry) in enumerate(summary.items()):
+        base = i * (len(MODES) + 1)
+        seeds = sorted({s for v in entry["rows"].values() for s in v["seeds"]})
+        for seed in seeds:  # one training seed across the rows: the pairing the differences use
+            xs, ys = zip(*[(base + j, v["success_pct"][v["seeds"].index(seed)])
+                           for j, v in enumerate(entry["rows"].get(r) for r in MODES) if v and seed in v["seeds"]])
+            ax.plot(xs, ys, color="0.8", lw=0.8, zorder=1)
         for j, r in enumerate(MODES):
             if r not in entry["rows"]:
                 continue
-            x = i * (len(MODES) + 1) + j
+            x = base + j
             v = entry["rows"][r]
             ax.scatter([x] * len(v["success_pct"]), v["success_pct"], color=f"C{j}", zorder=3,
                        label=r if i == 0 else None)
@@ -306,6 +312,7 @@ def plot(summary: dict, path: Path) -> None:
             labels.append(f"{setting}\n{r.replace('w/ ', '').replace(' Reconstruction', '')}")
     ax.set_xticks(ticks, labels, fontsize=7)
     ax.set_ylabel("validation success % (one point per training seed)")
+    ax.set_title("grey lines join one training seed's rows", fontsize=8)
     ax.set_ylim(0, 102)
     ax.legend(fontsize=8, loc="lower left")
     fig.tight_layout()
