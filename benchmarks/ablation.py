@@ -209,9 +209,9 @@ def paired_difference(row: np.ndarray, baseline: np.ndarray, rng: np.random.Gene
 
 
 def summarize(cells: list[dict], conditions: list[str]) -> dict:
-    rng = np.random.default_rng(0)
     out = {}
     for setting in dict.fromkeys(c["setting"] for c in cells):
+        rng = np.random.default_rng(0)  # per setting: cells of another setting do not move its intervals
         rows = {r: sorted(c["seed"] for c in cells if c["setting"] == setting and c["row"] == r) for r in MODES}
         entry = {"description": SETTINGS[setting].description, "rows": {}, "paired": {}}
         for r, seeds in rows.items():
