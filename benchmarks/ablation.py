@@ -113,22 +113,28 @@ def committed_cell(cell: Cell, episodes: int, conditions: list[str]) -> dict | N
             "reconstruction_quality": {"note": "checkpoint not kept"}}
 
 
-def holds_episodes(cell_result: dict, args: argparse.Namespace) -> bool:
-    """A finished cell has --episodes episodes of every condition asked for."""
-    return all(len(cell_result["successes"].get(c, [])) == args.episodes for c in args.conditions)
+def cell_steps(setting: str, budget: float) -> int:
+    """A cell's training steps: the setting's, scaled by --budget."""
+    return max(10, round(SETTINGS[setting].steps * budget))
+
+
+def is_finished_as_asked(cell_result: dict, args: argparse.Namespace) -> bool:
+    """A finished cell of this run's budget, with --episodes episodes of every condition asked for."""
+    return (cell_result["steps"] == cell_steps(cell_result["setting"], args.budget)
+            and all(len(cell_result["successes"].get(c, [])) == args.episodes for c in args.conditions))
 
 
 def run_cell(cell: Cell, args: argparse.Namespace, slots: threading.Semaphore) -> dict:
     """Train, evaluate and score one cell (each step reused when done); its results as a dict."""
     setting = SETTINGS[cell.setting]
-    steps = max(10, round(setting.steps * args.budget))
+    steps = cell_steps(cell.setting, args.budget)
     if args.budget == 1 and (done := committed_cell(cell, args.episodes, args.conditions)) is not None:
         return done
     folder = cell.folder(args.out)
     result_json = folder / "cell.json"
     if result_json.is_file():
         done = json.loads(result_json.read_text())
-        if done["steps"] == steps and holds_episodes(done, args):
+        if is_finished_as_asked(done, args):
             return done
     config = ROWS[cell.row][0]
     extra = train_args(setting, steps)
@@ -174,7 +180,7 @@ def finished_cells(args: argparse.Namespace) -> list[dict]:
     cells = []
     for path in sorted(args.out.glob("*/*/seed*/cell.json")):
         c = json.loads(path.read_text())
-        if holds_episodes(c, args):
+        if is_finished_as_asked(c, args):
             cells.append({**c, "successes": {k: c["successes"][k] for k in args.conditions}})
     if args.budget == 1:
         for seed in COMMITTED_RECIPE_CELLS:

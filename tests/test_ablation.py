@@ -67,3 +67,26 @@ def test_reading_follows_the_rule():
     assert res["rows"] == {"w/ Full Reconstruction": "hurts", "w/ Masked Reconstruction": "no difference we can detect"}
     summary = {"paper": ablation.summarize([cell("paper", r, 1000, 7) for r in ablation.MODES], conditions)["paper"]}
     assert "by the rule: partial" in ablation.markdown([], summary, conditions, 10)
+
+
+def test_finished_cells_hold_this_budget_and_these_episodes(tmp_path):
+    """The report and the resume read the same cells: a cell of another --budget or with fewer episodes is left
+    out, so a smoke run's cells never mix with real ones."""
+    import argparse
+    import json
+
+    def write(name: str, result: dict) -> None:
+        folder = tmp_path / "paper" / name / "seed1000"
+        folder.mkdir(parents=True)
+        (folder / "cell.json").write_text(json.dumps(result))
+
+    write("peract_baseline", cell("paper", "PerAct", 1000, 7))
+    write("full_reconstruction", {**cell("paper", "w/ Full Reconstruction", 1000, 7), "steps": 10})
+    short = cell("paper", "w/ Masked Reconstruction", 1000, 7, episodes=5)
+    write("masked_reconstruction", short)
+    args = argparse.Namespace(out=tmp_path, budget=1.0, episodes=10, conditions=list(CONDITIONS))
+    found = [(c["setting"], c["row"]) for c in ablation.finished_cells(args) if c["setting"] == "paper"]
+    assert found == [("paper", "PerAct")]
+    args.budget, args.episodes = 0.004, 5
+    assert not ablation.is_finished_as_asked(cell("paper", "PerAct", 1000, 7), args)
+    assert ablation.is_finished_as_asked({**short, "steps": 10}, args)
