@@ -124,18 +124,26 @@ def is_finished_as_asked(cell_result: dict, args: argparse.Namespace) -> bool:
             and all(len(cell_result["successes"].get(c, [])) == args.episodes for c in args.conditions))
 
 
-def run_cell(cell: Cell, args: argparse.Namespace, slots: threading.Semaphore) -> dict:
-    """Train, evaluate and score one cell (each step reused when done); its results as a dict."""
-    setting = SETTINGS[cell.setting]
-    steps = cell_steps(cell.setting, args.budget)
+def reusable_cell(cell: Cell, args: argparse.Namespace) -> dict | None:
+    """The cell's results when a committed run or an earlier process already finished it as asked, else None."""
     if args.budget == 1 and (done := committed_cell(cell, args.episodes, args.conditions)) is not None:
         return done
-    folder = cell.folder(args.out)
-    result_json = folder / "cell.json"
+    result_json = cell.folder(args.out) / "cell.json"
     if result_json.is_file():
         done = json.loads(result_json.read_text())
         if is_finished_as_asked(done, args):
             return done
+    return None
+
+
+def run_cell(cell: Cell, args: argparse.Namespace, slots: threading.Semaphore) -> dict:
+    """Train, evaluate and score one cell (each step reused when done); its results as a dict."""
+    if (done := reusable_cell(cell, args)) is not None:
+        return done
+    setting = SETTINGS[cell.setting]
+    steps = cell_steps(cell.setting, args.budget)
+    folder = cell.folder(args.out)
+    result_json = folder / "cell.json"
     config = ROWS[cell.row][0]
     extra = train_args(setting, steps)
     recipe = training_recipe(config, setting.data(), extra)
@@ -369,20 +377,29 @@ def main(argv=None) -> int:
 
     # seed-major: an interrupted grid holds whole seeds of every setting, each row paired with PerAct
     grid = [Cell(s, r, seed) for seed in args.seeds for s in args.settings for r in args.rows]
+    to_run = {cell for cell in grid if reusable_cell(cell, args) is None}
+    print(f"grid: {len(grid)} cells, {len(grid) - len(to_run)} already finished, {len(to_run)} to run", flush=True)
     slots = threading.Semaphore(args.jobs)
     cells, lock, start = [], threading.Lock(), time.perf_counter()
+    ran_now = 0
 
     def one(cell: Cell) -> None:
+        nonlocal ran_now
         result = run_cell(cell, args, slots)
         with lock:
             cells.append(result)
-            write_report(finished_cells(args), args)
-            done, elapsed = len(cells), time.perf_counter() - start
-            eta = elapsed / done * (len(grid) - done)
             total = sum(sum(v) for v in result["successes"].values())
-            print(f"[{done}/{len(grid)}] {cell.setting} / {cell.row} / seed {cell.seed}: "
-                  f"{total}/{args.episodes * len(args.conditions)} in {result['cell_seconds'] / 60:.0f} min; "
-                  f"{elapsed / 60:.0f} min so far, ETA {eta / 60:.0f} min", flush=True)
+            line = (f"[{len(cells)}/{len(grid)}] {cell.setting} / {cell.row} / seed {cell.seed}: "
+                    f"{total}/{args.episodes * len(args.conditions)}")
+            if cell not in to_run:
+                print(f"{line}, reused", flush=True)
+                return
+            write_report(finished_cells(args), args)
+            ran_now += 1
+            elapsed = time.perf_counter() - start
+            eta = elapsed / ran_now * (len(to_run) - ran_now)  # from the cells this process ran, not the reused
+            print(f"{line} in {result['cell_seconds'] / 60:.0f} min; {elapsed / 60:.0f} min so far, "
+                  f"ETA {eta / 60:.0f} min", flush=True)
 
     with ThreadPoolExecutor(args.jobs) as pool:
         for f in [pool.submit(one, cell) for cell in grid]:

@@ -87,6 +87,10 @@ def test_finished_cells_hold_this_budget_and_these_episodes(tmp_path):
     args = argparse.Namespace(out=tmp_path, budget=1.0, episodes=10, conditions=list(CONDITIONS))
     found = [(c["setting"], c["row"]) for c in ablation.finished_cells(args) if c["setting"] == "paper"]
     assert found == [("paper", "PerAct")]
+    reusable = [row for row in ("PerAct", "w/ Full Reconstruction", "w/ Masked Reconstruction")
+                if ablation.reusable_cell(ablation.Cell("paper", row, 1000), args) is not None]
+    assert reusable == ["PerAct"]
+    assert ablation.reusable_cell(ablation.Cell("paper", "PerAct", 1001), args) is None
     args.budget, args.episodes = 0.004, 5
     assert not ablation.is_finished_as_asked(cell("paper", "PerAct", 1000, 7), args)
     assert ablation.is_finished_as_asked({**short, "steps": 10}, args)
