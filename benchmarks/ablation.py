@@ -137,9 +137,7 @@ def reusable_cell(cell: Cell, args: argparse.Namespace) -> dict | None:
 
 
 def run_cell(cell: Cell, args: argparse.Namespace, slots: threading.Semaphore) -> dict:
-    """Train, evaluate and score one cell (each step reused when done); its results as a dict."""
-    if (done := reusable_cell(cell, args)) is not None:
-        return done
+    """Train, evaluate and score one unfinished cell (each step reused when done); its results as a dict."""
     setting = SETTINGS[cell.setting]
     steps = cell_steps(cell.setting, args.budget)
     folder = cell.folder(args.out)
@@ -377,27 +375,28 @@ def main(argv=None) -> int:
 
     # seed-major: an interrupted grid holds whole seeds of every setting, each row paired with PerAct
     grid = [Cell(s, r, seed) for seed in args.seeds for s in args.settings for r in args.rows]
-    to_run = {cell for cell in grid if reusable_cell(cell, args) is None}
-    print(f"grid: {len(grid)} cells, {len(grid) - len(to_run)} already finished, {len(to_run)} to run", flush=True)
+    reused = {cell: done for cell in grid if (done := reusable_cell(cell, args)) is not None}
+    to_run = len(grid) - len(reused)
+    print(f"grid: {len(grid)} cells, {len(reused)} already finished, {to_run} to run", flush=True)
     slots = threading.Semaphore(args.jobs)
     cells, lock, start = [], threading.Lock(), time.perf_counter()
     ran_now = 0
 
     def one(cell: Cell) -> None:
         nonlocal ran_now
-        result = run_cell(cell, args, slots)
+        result = reused[cell] if cell in reused else run_cell(cell, args, slots)
         with lock:
             cells.append(result)
             total = sum(sum(v) for v in result["successes"].values())
             line = (f"[{len(cells)}/{len(grid)}] {cell.setting} / {cell.row} / seed {cell.seed}: "
                     f"{total}/{args.episodes * len(args.conditions)}")
-            if cell not in to_run:
+            if cell in reused:
                 print(f"{line}, reused", flush=True)
                 return
             write_report(finished_cells(args), args)
             ran_now += 1
             elapsed = time.perf_counter() - start
-            eta = elapsed / ran_now * (len(to_run) - ran_now)  # from the cells this process ran, not the reused
+            eta = elapsed / ran_now * (to_run - ran_now)  # from the cells this process ran, not the reused
             print(f"{line} in {result['cell_seconds'] / 60:.0f} min; {elapsed / 60:.0f} min so far, "
                   f"ETA {eta / 60:.0f} min", flush=True)
 

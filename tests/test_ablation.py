@@ -87,7 +87,7 @@ def test_finished_cells_hold_this_budget_and_these_episodes(tmp_path):
     args = argparse.Namespace(out=tmp_path, budget=1.0, episodes=10, conditions=list(CONDITIONS))
     found = [(c["setting"], c["row"]) for c in ablation.finished_cells(args) if c["setting"] == "paper"]
     assert found == [("paper", "PerAct")]
-    reusable = [row for row in ("PerAct", "w/ Full Reconstruction", "w/ Masked Reconstruction")
+    reusable = [row for row in ablation.MODES
                 if ablation.reusable_cell(ablation.Cell("paper", row, 1000), args) is not None]
     assert reusable == ["PerAct"]
     assert ablation.reusable_cell(ablation.Cell("paper", "PerAct", 1001), args) is None
