@@ -343,6 +343,14 @@ def write_report(cells: list[dict], args: argparse.Namespace) -> None:
     plot(summary, args.report.with_suffix(".png"))
 
 
+def eta_seconds(ran_seconds: list[float], left: int, jobs: int) -> float:
+    """The cells left, `jobs` at a time, at the mean time of the cells this process ran (reused ones take none).
+
+    Wall time per finished cell would read twice too long when the first of two parallel cells finishes.
+    """
+    return sum(ran_seconds) / len(ran_seconds) * math.ceil(left / jobs)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.ablation", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -380,10 +388,9 @@ def main(argv=None) -> int:
     print(f"grid: {len(grid)} cells, {len(reused)} already finished, {to_run} to run", flush=True)
     slots = threading.Semaphore(args.jobs)
     cells, lock, start = [], threading.Lock(), time.perf_counter()
-    ran_now = 0
+    ran_seconds: list[float] = []
 
     def one(cell: Cell) -> None:
-        nonlocal ran_now
         result = reused[cell] if cell in reused else run_cell(cell, args, slots)
         with lock:
             cells.append(result)
@@ -394,9 +401,9 @@ def main(argv=None) -> int:
                 print(f"{line}, reused", flush=True)
                 return
             write_report(finished_cells(args), args)
-            ran_now += 1
+            ran_seconds.append(result["cell_seconds"])
             elapsed = time.perf_counter() - start
-            eta = elapsed / ran_now * (to_run - ran_now)  # from the cells this process ran, not the reused
+            eta = eta_seconds(ran_seconds, to_run - len(ran_seconds), args.jobs)
             print(f"{line} in {result['cell_seconds'] / 60:.0f} min; {elapsed / 60:.0f} min so far, "
                   f"ETA {eta / 60:.0f} min", flush=True)
 

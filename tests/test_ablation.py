@@ -94,3 +94,10 @@ def test_finished_cells_hold_this_budget_and_these_episodes(tmp_path):
     args.budget, args.episodes = 0.004, 5
     assert not ablation.is_finished_as_asked(cell("paper", "PerAct", 1000, 7), args)
     assert ablation.is_finished_as_asked({**short, "steps": 10}, args)
+
+
+def test_eta_counts_the_cells_left_jobs_at_a_time():
+    # the first of two parallel 30-min cells done, one running and one queued: one more round, not two
+    assert ablation.eta_seconds([1800.0], left=2, jobs=2) == 1800.0
+    assert ablation.eta_seconds([1200.0, 2400.0], left=3, jobs=2) == 2 * 1800.0
+    assert ablation.eta_seconds([1800.0], left=3, jobs=1) == 3 * 1800.0
