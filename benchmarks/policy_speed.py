@@ -199,14 +199,18 @@ def _run(target, args) -> dict:
 
 
 def main() -> None:
+    from lerobot_peract3d.configuration_peract3d import RECONSTRUCTION_MODES, PerAct3DConfig
+
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--reconstruction", default="masked", choices=["none", "full", "masked"])
-    ap.add_argument("--inference-shifts", type=int, default=1, help="select_action's shifted copies (1, 3 or 5)")
-    ap.add_argument("--translation-window-cm", type=float, default=0.0,
-                    help="select_action's translation window (0: the argmax voxel)")
+    # the policy's own defaults (the recipe), so a bare run times what users run
+    ap.add_argument("--reconstruction", default=PerAct3DConfig.reconstruction, choices=RECONSTRUCTION_MODES)
+    ap.add_argument("--inference-shifts", type=int, default=PerAct3DConfig.inference_shifts,
+                    help="select_action's shifted copies (1, 3 or 5; default the policy's)")
+    ap.add_argument("--translation-window-cm", type=float, default=PerAct3DConfig.translation_window_cm,
+                    help="select_action's translation window (0: the argmax voxel; default the policy's)")
     default_ds = REPO / "data" / "open_drawer"
     ap.add_argument("--dataset", type=Path, default=default_ds if (default_ds / "meta").is_dir() else None,
                     help="recorded LeRobotDataset root (default data/open_drawer when it exists)")
