@@ -384,31 +384,31 @@ def main(argv=None) -> int:
     # seed-major: an interrupted grid holds whole seeds of every setting, each row paired with PerAct
     grid = [Cell(s, r, seed) for seed in args.seeds for s in args.settings for r in args.rows]
     reused = {cell: done for cell in grid if (done := reusable_cell(cell, args)) is not None}
-    to_run = len(grid) - len(reused)
-    print(f"grid: {len(grid)} cells, {len(reused)} already finished, {to_run} to run", flush=True)
-    slots = threading.Semaphore(args.jobs)
-    cells, lock, start = [], threading.Lock(), time.perf_counter()
+    to_run = [cell for cell in grid if cell not in reused]
+    print(f"grid: {len(grid)} cells, {len(reused)} already finished, {len(to_run)} to run", flush=True)
+
+    def progress(n: int, cell: Cell, result: dict) -> str:
+        total = sum(sum(v) for v in result["successes"].values())
+        return (f"[{n}/{len(grid)}] {cell.setting} / {cell.row} / seed {cell.seed}: "
+                f"{total}/{args.episodes * len(args.conditions)}")
+
+    for n, (cell, result) in enumerate(reused.items(), 1):
+        print(f"{progress(n, cell, result)}, reused", flush=True)
     ran_seconds: list[float] = []
+    slots, lock, start = threading.Semaphore(args.jobs), threading.Lock(), time.perf_counter()
 
     def one(cell: Cell) -> None:
-        result = reused[cell] if cell in reused else run_cell(cell, args, slots)
+        result = run_cell(cell, args, slots)
         with lock:
-            cells.append(result)
-            total = sum(sum(v) for v in result["successes"].values())
-            line = (f"[{len(cells)}/{len(grid)}] {cell.setting} / {cell.row} / seed {cell.seed}: "
-                    f"{total}/{args.episodes * len(args.conditions)}")
-            if cell in reused:
-                print(f"{line}, reused", flush=True)
-                return
             write_report(finished_cells(args), args)
             ran_seconds.append(result["cell_seconds"])
             elapsed = time.perf_counter() - start
-            eta = eta_seconds(ran_seconds, to_run - len(ran_seconds), args.jobs)
-            print(f"{line} in {result['cell_seconds'] / 60:.0f} min; {elapsed / 60:.0f} min so far, "
-                  f"ETA {eta / 60:.0f} min", flush=True)
+            eta = eta_seconds(ran_seconds, len(to_run) - len(ran_seconds), args.jobs)
+            print(f"{progress(len(reused) + len(ran_seconds), cell, result)} in {result['cell_seconds'] / 60:.0f} "
+                  f"min; {elapsed / 60:.0f} min so far, ETA {eta / 60:.0f} min", flush=True)
 
     with ThreadPoolExecutor(args.jobs) as pool:
-        for f in [pool.submit(one, cell) for cell in grid]:
+        for f in [pool.submit(one, cell) for cell in to_run]:
             f.result()
     everything = finished_cells(args)
     write_report(everything, args)
