@@ -47,6 +47,7 @@ def _batches(args, n_batches: int):
     import torch
 
     from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
+    from lerobot_peract3d.dataset_contract import resolve_config
 
     if args.dataset is None:
         sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the tests' synthetic scene
@@ -93,6 +94,7 @@ def _ours(args, queue) -> None:
 
     torch.set_num_threads(args.threads)
     from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
+    from lerobot_peract3d.dataset_contract import resolve_config
     from lerobot_peract3d.modeling_peract3d import PerAct3DPolicy
     from lerobot_peract3d.observation import batch_to_points
 
@@ -133,6 +135,7 @@ def _dense(args, queue) -> None:
     from benchmarks.dense_peract import DensePerAct
     from lerobot_peract3d.action_codec import ActionCodec
     from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
+    from lerobot_peract3d.dataset_contract import resolve_config
     from lerobot_peract3d.observation import batch_to_points
     from lerobot_peract3d.voxelizer import Voxelizer
 
@@ -140,7 +143,7 @@ def _dense(args, queue) -> None:
     rss_imports = _rss_mb()
     g = args.dense_grid
     cfg = PerAct3DConfig(device="cpu", voxel_size=g)
-    cfg.fill_defaults()
+    resolve_config(cfg)
     vox = Voxelizer(cfg.scene_bounds, g, cfg.patch_size)
     codec = ActionCodec(cfg.scene_bounds, g, cfg.rotation_resolution_deg)
     torch.manual_seed(0)
@@ -167,7 +170,7 @@ def _dense(args, queue) -> None:
         flat = trans.argmax(-1)
         ijk = torch.stack([flat // (g * g), (flat // g) % g, flat % g], -1)
         nb = codec.num_rotation_bins
-        return codec.decode(ijk, other[:, :3 * nb].reshape(-1, 3, nb).argmax(-1), other[:, 3 * nb:3 * nb + 2].argmax(-1),
+        return codec.action_from_classes(ijk, other[:, :3 * nb].reshape(-1, 3, nb).argmax(-1), other[:, 3 * nb:3 * nb + 2].argmax(-1),
                             other[:, 3 * nb + 2:].argmax(-1))
 
     t_train = _timeit(train_step, args.dense_repeats, warmup=False)

@@ -1,4 +1,4 @@
-"""The 9-D keyframe action <-> PerAct's discrete targets, and back from the network's argmaxes.
+"""The 9-D keyframe action <-> PerAct's discrete targets.
 
 Action layout (schema.ACTION_NAMES): x, y, z (world m), qx, qy, qz, qw, gripper_open, ignore_collision.
 Targets: the voxel containing the position, three euler-xyz angles rounded to the nearest of 72 `resolution_deg`
@@ -103,8 +103,9 @@ class ActionCodec:
         quat = normalize_quaternion(Rotation.from_euler("xyz", deg, degrees=True).as_quat())
         return torch.from_numpy(quat).float().to(bins.device)
 
-    def decode(self, voxel: Tensor, rotation: Tensor, gripper: Tensor, collision: Tensor) -> Tensor:
-        """Argmax classes -> (B, 9) action: voxel centre, bin-centre quaternion, gripper and collision as 0/1."""
+    def action_from_classes(self, voxel: Tensor, rotation: Tensor, gripper: Tensor, collision: Tensor) -> Tensor:
+        """Classes -> (B, 9) action: voxel centre, bin-centre quaternion, gripper and collision as 0/1 (encode's
+        inverse up to the bins; the policy's own decoding is decoding.decode_actions)."""
         return torch.cat([
             self.voxel_centre(voxel), self.bins_to_quaternion(rotation),
             gripper.float()[:, None], collision.float()[:, None],

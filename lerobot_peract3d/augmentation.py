@@ -25,9 +25,7 @@ import torch
 from torch import Tensor
 
 from lerobot_peract3d.geometry import quat_multiply, yaw_matrix, yaw_quaternion
-from lerobot_peract3d.observation import FINGER_SCALE
-from lerobot_peract3d.schema import ACTION_SLICES, PROPRIO_SLICES
-from lerobot_peract3d.schema import FINGER_TRAVEL_M
+from lerobot_peract3d.schema import ACTION_SLICES, FINGER_SCALE, FINGER_TRAVEL_M, PROPRIO_SLICES
 
 
 @dataclass

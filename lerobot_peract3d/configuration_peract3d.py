@@ -22,6 +22,14 @@ RECONSTRUCTION_MODES = ("none", "full", "masked")
 MASK_SCOPES = ("input", "encoder", "reconstruction")
 INFERENCE_SHIFTS = (1, 3, 5)  # select_action's copies of the scene: odd, so the median is one of them
 MAX_TRANSLATION_WINDOW_CM = 15.0  # 3 patches: the window reads the inference_patches candidates only
+# the fields with a set of values, and those with a range: (low, high, "[]" closed or "()" open at each end)
+_CHOICES = {"reconstruction": RECONSTRUCTION_MODES, "mask_scope": MASK_SCOPES, "n_obs_steps": (1,),  # the current frame
+            "inference_shifts": INFERENCE_SHIFTS, "depth_unit": (None, *schema.DEPTH_UNITS)}
+_RANGES = {"inference_patches": (1, float("inf"), "[)"), "local_readout_dim": (1, float("inf"), "[)"),
+           "translation_window_cm": (0.0, MAX_TRANSLATION_WINDOW_CM, "[]"), "aug_color_prob": (0.0, 1.0, "[]"),
+           "aug_color_gain": (0.0, float("inf"), "[)"), "aug_color_shift": (0.0, float("inf"), "[)"),
+           "aug_finger_m": (0.0, schema.FINGER_TRAVEL_M, "[]"), "occupancy_class_weight": (0.0, 1.0, "()"),
+           "patch_occupancy_class_weight": (0.0, 1.0, "()")}
 
 
 @OptimizerConfig.register_subclass("adamw_fused")
@@ -85,7 +93,10 @@ class PerAct3DConfig(PreTrainedConfig):
             must still reconstruct them) while the local decoder sees every occupied patch, so the action is
             never trained on a scene whose handle is hidden. "reconstruction": as "input", but a masked
             sample trains the reconstruction only; the action losses average over the unmasked samples.
-        patch_occupancy_class_weight, occupancy_class_weight: eq. 1's w at the patch and voxel levels.
+        patch_occupancy_class_weight, occupancy_class_weight: eq. 1's class-imbalance w (weight on occupied, 1 - w
+            on empty) at the two levels of the factorized occupancy p(voxel) = p(patch) p(voxel | patch); the
+            defaults are the empty fractions measured on RLBench open-drawer (losses.suggest_occupancy_weights
+            measures them on your data).
         *_loss_weight: weights of the six loss terms (PerAct and the paper: 1 each).
         augment: PerAct's SE(3) augmentation in training.
         aug_translation_m: translation range per axis, metres (PerAct: 0.125).
@@ -102,7 +113,8 @@ class PerAct3DConfig(PreTrainedConfig):
             stop is the held bar's size, which the demos show for one bar only (0.01: docs/results/finger_width.md).
         optimizer_lr, optimizer_weight_decay, optimizer_betas: AdamW (PerAct: LAMB, lr 5e-4, weight decay 1e-6).
         scheduler_warmup_steps, scheduler_decay_steps, scheduler_decay_lr: linear warm-up, then cosine decay
-            (LeRobot's cosine_decay_with_warmup; warm-up 0 = constant lr as PerAct).
+            (LeRobot's cosine_decay_with_warmup, which scales both down when training is shorter; warm-up 0 =
+            constant lr as PerAct).
     """
 
     n_obs_steps: int = 1
@@ -114,14 +126,14 @@ class PerAct3DConfig(PreTrainedConfig):
     push_to_hub: bool = False
 
     # observation space
-    cameras: list[str] | None = None  # None: every camera of the dataset with RGB, depth and calibration
-    scene_bounds: list[float] | None = None  # None: the dataset's recorded bounds
-    depth_unit: str | None = None  # None: the unit LeRobot's reader returns the dataset's depth in
-    voxel_size: int = 100  # voxels per axis
-    patch_size: int = 5  # voxels per patch edge: 100 / 5 = 20 -> 8000 patches
+    cameras: list[str] | None = None
+    scene_bounds: list[float] | None = None
+    depth_unit: str | None = None
+    voxel_size: int = 100
+    patch_size: int = 5
     max_depth_m: float = schema.MAX_DEPTH_M
 
-    # network (PerceiverIO)
+    # network
     token_dim: int = 64
     num_latents: int = 64
     latent_dim: int = 64
@@ -138,25 +150,20 @@ class PerAct3DConfig(PreTrainedConfig):
     rotation_resolution_deg: float = 5.0
     text_vocab_size: int = 4096
     text_max_len: int = 16
-    # the translation decoder: a FiLM-conditioned 3D conv U-Net over the patch grid, weights shared over positions
-    local_channels: int = 16  # conv channels at the patch grid (20^3, 5 cm cells)
-    local_coarse_channels: int = 32  # conv channels at half that resolution (10^3, 10 cm cells)
-    local_hidden_dim: int = 64  # the local feature at a patch (offsets, rotation/gripper/collision)
-    local_skip_radius: int = 2  # the offsets see the voxel content of the patches within +-this many patches
-    local_readout_dim: int | None = None  # the decoded latents' readout into the U-Net (None: local_channels)
-    inference_patches: int = 8  # select_action computes in-patch offsets at this many most likely patches
-    inference_shifts: int = 3  # select_action's copies of the scene, shifted by half a patch (1, 3 or 5; 1: off)
-    translation_window_cm: float = 6.0  # select_action's translation: mean of log p(voxel) within this of the argmax
+    local_channels: int = 16
+    local_coarse_channels: int = 32
+    local_hidden_dim: int = 64
+    local_skip_radius: int = 2
+    local_readout_dim: int | None = None
+    inference_patches: int = 8
+    inference_shifts: int = 3
+    translation_window_cm: float = 6.0
 
     # objectives
-    reconstruction: str = "masked"  # "none" (PerAct) | "full" | "masked"
+    reconstruction: str = "masked"
     mask_ratio: float = 0.8
     mask_sample_fraction: float = 0.5
-    mask_scope: str = "encoder"  # "input" (the paper) | "encoder" (chosen on validation seeds) | "reconstruction"
-    # eq. 1's class-imbalance w (weight on occupied, 1 - w on empty), at the two levels of the factorized
-    # occupancy p(voxel) = p(patch) p(voxel | patch); defaults = the empty fractions measured on RLBench
-    # open-drawer (~11% of patches occupied, ~15% of the voxels of occupied patches): see
-    # losses.suggest_occupancy_weights to measure them on your data.
+    mask_scope: str = "encoder"
     patch_occupancy_class_weight: float = 0.89
     occupancy_class_weight: float = 0.85
     translation_loss_weight: float = 1.0
@@ -166,7 +173,7 @@ class PerAct3DConfig(PreTrainedConfig):
     occupancy_loss_weight: float = 1.0
     rgb_loss_weight: float = 1.0
 
-    # PerAct's SE(3) augmentation (training only)
+    # augmentation (training only)
     augment: bool = True
     aug_translation_m: float = 0.125
     aug_yaw_deg: float = 45.0
@@ -178,53 +185,28 @@ class PerAct3DConfig(PreTrainedConfig):
     aug_color_shift: float = 0.25
     aug_finger_m: float = 0.01
 
-    # optimizer: PerAct uses LAMB (lr 5e-4), which torch lacks; AdamW at twice that lr, PerAct's weight decay
     optimizer_lr: float = 1e-3
     optimizer_weight_decay: float = 1e-6
     optimizer_betas: tuple[float, float] = (0.9, 0.999)
-    # lr schedule: linear warm-up to optimizer_lr, then cosine decay to scheduler_decay_lr over
-    # scheduler_decay_steps (LeRobot scales both down when training is shorter); warm-up 0 = constant lr
     scheduler_warmup_steps: int = 100
     scheduler_decay_steps: int = 2500
     scheduler_decay_lr: float = 5e-5
 
     def __post_init__(self):
         super().__post_init__()
-        if self.reconstruction not in RECONSTRUCTION_MODES:
-            raise ValueError(f"reconstruction must be one of {RECONSTRUCTION_MODES}; got {self.reconstruction!r}")
-        if self.mask_scope not in MASK_SCOPES:
-            raise ValueError(f"mask_scope must be one of {MASK_SCOPES}; got {self.mask_scope!r}")
+        for name, choices in _CHOICES.items():
+            if getattr(self, name) not in choices:
+                raise ValueError(f"{name} must be one of {choices}; got {getattr(self, name)!r}")
+        for name, (lo, hi, ends) in _RANGES.items():
+            value = getattr(self, name)
+            if value is not None and not _within(value, lo, hi, ends):
+                raise ValueError(f"{name} must be in {ends[0]}{lo}, {hi}{ends[1]}; got {value}")
         if self.voxel_size % self.patch_size:
             raise ValueError(f"voxel_size {self.voxel_size} must be a multiple of patch_size {self.patch_size}")
         if self.scene_bounds is not None:
-            check_scene_bounds(self.scene_bounds, "scene_bounds")
-        if self.depth_unit is not None and self.depth_unit not in schema.DEPTH_UNITS:
-            raise ValueError(f"depth_unit must be one of {tuple(schema.DEPTH_UNITS)}; got {self.depth_unit!r}")
+            schema.check_scene_bounds(self.scene_bounds, "scene_bounds")
         if self.cameras is not None and not self.cameras:
             raise ValueError("cameras is empty: name at least one camera, or leave it None to fuse every camera")
-        if self.inference_patches < 1:
-            raise ValueError(f"inference_patches must be at least 1; got {self.inference_patches}")
-        if self.inference_shifts not in INFERENCE_SHIFTS:
-            raise ValueError(f"inference_shifts must be one of {INFERENCE_SHIFTS} (an odd count, for the median); "
-                             f"got {self.inference_shifts}")
-        if not 0 <= self.translation_window_cm <= MAX_TRANSLATION_WINDOW_CM:
-            raise ValueError(f"translation_window_cm must be in [0, {MAX_TRANSLATION_WINDOW_CM}] cm (0: the argmax "
-                             f"voxel); got {self.translation_window_cm}")
-        if self.n_obs_steps != 1:
-            raise ValueError(f"peract3d uses the current frame only: n_obs_steps must be 1, got {self.n_obs_steps}")
-        if self.local_readout_dim is not None and self.local_readout_dim < 1:
-            raise ValueError(f"local_readout_dim must be at least 1 (or None); got {self.local_readout_dim}")
-        if not 0.0 <= self.aug_color_prob <= 1.0:
-            raise ValueError(f"aug_color_prob must be in [0, 1]; got {self.aug_color_prob}")
-        if self.aug_color_gain < 0 or self.aug_color_shift < 0:
-            raise ValueError(f"aug_color_gain and aug_color_shift must be >= 0; got {self.aug_color_gain}, "
-                             f"{self.aug_color_shift}")
-        if not 0.0 <= self.aug_finger_m <= schema.FINGER_TRAVEL_M:
-            raise ValueError(f"aug_finger_m must be in [0, {schema.FINGER_TRAVEL_M}] m (the fingers' travel); "
-                             f"got {self.aug_finger_m}")
-        for name in ("occupancy_class_weight", "patch_occupancy_class_weight"):
-            if not 0.0 < getattr(self, name) < 1.0:
-                raise ValueError(f"{name} must be in (0, 1); got {getattr(self, name)}")
 
     def get_optimizer_preset(self) -> AdamWConfig:
         return FusedAdamWConfig(lr=self.optimizer_lr, weight_decay=self.optimizer_weight_decay,
@@ -251,56 +233,11 @@ class PerAct3DConfig(PreTrainedConfig):
         return list(self.cameras)
 
     def validate_features(self) -> None:
-        """Pick the cameras (all that have RGB, depth and calibration, unless named) and check the dataset/env
-        provides each one's RGB, depth and calibration, and the state."""
-        have = self.input_features or {}
-        if self.cameras is None:
-            self.cameras = schema.rgbd_cameras(have)
-            if not self.cameras:
-                raise ValueError(
-                    f"the dataset/env features have no camera with RGB, depth and calibration (peract3d needs, per "
-                    f"camera C: {schema.rgb_key('C')}, {schema.depth_key('C')}, {schema.intrinsics_key('C')}, "
-                    f"{schema.extrinsics_key('C')}); have {sorted(have)}")
-        missing = [k for k in self.required_input_keys() if k not in have]
-        if missing:
-            raise ValueError(f"peract3d needs input features {missing}, missing from the dataset/env features "
-                             f"(have {sorted(have)}); cameras with all four: {schema.rgbd_cameras(have)}")
-        for cam in self.cameras:
-            for key, n in ((schema.intrinsics_key(cam), 9), (schema.extrinsics_key(cam), 16)):
-                shape = tuple(have[key].shape)
-                if int(_prod(shape)) != n:
-                    raise ValueError(f"{key} must hold {n} floats; the features declare shape {shape}")
-        state = tuple(have[schema.STATE_KEY].shape)
-        if state != (schema.STATE_DIM,):
-            raise ValueError(f"{schema.STATE_KEY} must be ({schema.STATE_DIM},) {schema.STATE_NAMES}; the features "
-                             f"declare {state}")
-        if self.output_features and schema.ACTION_KEY in self.output_features:
-            shape = tuple(self.output_features[schema.ACTION_KEY].shape)
-            if shape != (schema.ACTION_DIM,):
-                raise ValueError(f"{schema.ACTION_KEY} must be ({schema.ACTION_DIM},) {schema.ACTION_NAMES}; got {shape}")
+        """LeRobot's hook: the dataset contract checks the features and picks the cameras
+        (dataset_contract.check_features)."""
+        from lerobot_peract3d.dataset_contract import check_features
 
-    def adopt_dataset(self, dataset_meta) -> None:
-        """Take the scene bounds and the depth unit from a LeRobot dataset's metadata, where not set; a set value
-        that contradicts the dataset's depth unit is refused (its depth would be read 1000x off)."""
-        from lerobot_peract3d.dataset_contract import dataset_scene_bounds, reader_depth_unit
-
-        if self.scene_bounds is None:
-            self.scene_bounds = dataset_scene_bounds(dataset_meta.features)
-        unit = reader_depth_unit(dataset_meta, [schema.depth_key(cam) for cam in self.resolved_cameras()])
-        if self.depth_unit is not None and self.depth_unit != unit:
-            raise ValueError(f"depth_unit={self.depth_unit!r} (from --policy.depth_unit or a checkpoint's config), "
-                             f"but LeRobot's reader returns this dataset's depth in {unit!r}: drop --policy.depth_unit, "
-                             f"or read with --dataset.depth_output_unit={self.depth_unit}")
-        self.depth_unit = unit
-
-    def fill_defaults(self) -> None:
-        """Without a dataset: the recorder's rig, workspace and unit (what the eval env sends)."""
-        if self.cameras is None:
-            self.cameras = list(schema.CAMERAS)
-        if self.scene_bounds is None:
-            self.scene_bounds = list(schema.WORKSPACE_BOUNDS)
-        if self.depth_unit is None:
-            self.depth_unit = "m"
+        check_features(self)
 
     @property
     def observation_delta_indices(self) -> None:
@@ -315,20 +252,8 @@ class PerAct3DConfig(PreTrainedConfig):
         return None
 
 
-def check_scene_bounds(bounds, name: str) -> list[float]:
-    """`bounds` as 6 floats (x_min, y_min, z_min, x_max, y_max, z_max), each max above its min."""
-    import math
-
-    values = [float(x) for x in bounds]
-    if len(values) != 6 or not all(math.isfinite(x) for x in values) or any(
-            values[i + 3] <= values[i] for i in range(3)):
-        raise ValueError(f"{name} must be 6 finite numbers (x_min, y_min, z_min, x_max, y_max, z_max) with each max "
-                         f"above its min; got {list(bounds)}")
-    return values
-
-
-def _prod(shape) -> int:
-    out = 1
-    for s in shape:
-        out *= int(s)
-    return out
+def _within(value, lo, hi, ends: str) -> bool:
+    """lo <= value <= hi, each end closed ("[", "]") or open ("(", ")")."""
+    above = lo <= value if ends[0] == "[" else lo < value
+    below = value <= hi if ends[1] == "]" else value < hi
+    return above and below

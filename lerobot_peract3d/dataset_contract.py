@@ -1,12 +1,15 @@
-"""What a LeRobot dataset declares for peract3d beyond its feature keys: the workspace and the depth unit.
+"""What a LeRobot dataset (or env) declares for peract3d, resolved into a policy config: the cameras, the
+workspace and the depth unit (`resolve_config`).
 
-Read from LeRobot's own metadata, never guessed from the data: the scene bounds from the action feature's info
-(schema.SCENE_BOUNDS_INFO), the depth unit from LeRobot's `depth_unit` feature info and its reader's conversion.
+Read from LeRobot's own metadata, never guessed from the data: the cameras from the features, the scene bounds
+from the action feature's info (schema.SCENE_BOUNDS_INFO), the depth unit from LeRobot's `depth_unit` feature
+info and its reader's conversion. The config declares; this module fills what it leaves to the dataset.
 """
 
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 from lerobot_peract3d import schema
@@ -18,10 +21,66 @@ class DatasetContractError(ValueError):
     """A dataset that lacks, or contradicts, what peract3d must know about it; the message says how to fix it."""
 
 
+def resolve_config(config, dataset_meta=None) -> None:
+    """Fill a PerAct3DConfig's cameras, scene bounds and depth unit from its features and the dataset, where it
+    leaves them None; without a dataset, the drawer world's rig, workspace and metres (what its eval env sends)."""
+    if config.input_features:
+        check_features(config)
+    if dataset_meta is not None:
+        adopt_dataset(config, dataset_meta)
+    if config.cameras is None:
+        config.cameras = list(schema.CAMERAS)
+    if config.scene_bounds is None:
+        config.scene_bounds = list(schema.WORKSPACE_BOUNDS)
+    if config.depth_unit is None:
+        config.depth_unit = "m"
+
+
+def check_features(config) -> None:
+    """Pick the cameras (all that have RGB, depth and calibration, unless named) and check the dataset/env
+    provides each one's RGB, depth and calibration, and the state."""
+    have = config.input_features or {}
+    if config.cameras is None:
+        config.cameras = schema.rgbd_cameras(have)
+        if not config.cameras:
+            raise ValueError(
+                f"the dataset/env features have no camera with RGB, depth and calibration (peract3d needs, per "
+                f"camera C: {schema.rgb_key('C')}, {schema.depth_key('C')}, {schema.intrinsics_key('C')}, "
+                f"{schema.extrinsics_key('C')}); have {sorted(have)}")
+    missing = [k for k in config.required_input_keys() if k not in have]
+    if missing:
+        raise ValueError(f"peract3d needs input features {missing}, missing from the dataset/env features "
+                         f"(have {sorted(have)}); cameras with all four: {schema.rgbd_cameras(have)}")
+    for cam in config.cameras:
+        for key, n in ((schema.intrinsics_key(cam), 9), (schema.extrinsics_key(cam), 16)):
+            shape = tuple(have[key].shape)
+            if math.prod(shape) != n:
+                raise ValueError(f"{key} must hold {n} floats; the features declare shape {shape}")
+    state = tuple(have[schema.STATE_KEY].shape)
+    if state != (schema.STATE_DIM,):
+        raise ValueError(f"{schema.STATE_KEY} must be ({schema.STATE_DIM},) {schema.STATE_NAMES}; the features "
+                         f"declare {state}")
+    if config.output_features and schema.ACTION_KEY in config.output_features:
+        shape = tuple(config.output_features[schema.ACTION_KEY].shape)
+        if shape != (schema.ACTION_DIM,):
+            raise ValueError(f"{schema.ACTION_KEY} must be ({schema.ACTION_DIM},) {schema.ACTION_NAMES}; got {shape}")
+
+
+def adopt_dataset(config, dataset_meta) -> None:
+    """Take the scene bounds and the depth unit from a LeRobot dataset's metadata, where not set; a set value
+    that contradicts the dataset's depth unit is refused (its depth would be read 1000x off)."""
+    if config.scene_bounds is None:
+        config.scene_bounds = dataset_scene_bounds(dataset_meta.features)
+    unit = reader_depth_unit(dataset_meta, [schema.depth_key(cam) for cam in config.resolved_cameras()])
+    if config.depth_unit is not None and config.depth_unit != unit:
+        raise ValueError(f"depth_unit={config.depth_unit!r} (from --policy.depth_unit or a checkpoint's config), "
+                         f"but LeRobot's reader returns this dataset's depth in {unit!r}: drop --policy.depth_unit, "
+                         f"or read with --dataset.depth_output_unit={config.depth_unit}")
+    config.depth_unit = unit
+
+
 def dataset_scene_bounds(features: dict) -> list[float]:
     """The workspace a dataset records in its action feature's info."""
-    from lerobot_peract3d.configuration_peract3d import check_scene_bounds
-
     info = (features.get(schema.ACTION_KEY) or {}).get("info") or {}
     bounds = info.get(schema.SCENE_BOUNDS_INFO)
     if bounds is None and _recorder_schema_version(features) in (1, 2):
@@ -32,7 +91,7 @@ def dataset_scene_bounds(features: dict) -> list[float]:
             f"in meta/info.json): add them there as [x_min, y_min, z_min, x_max, y_max, z_max] in world metres, or "
             f"pass --policy.scene_bounds='[...]'")
     try:
-        return check_scene_bounds(bounds, f"features[{schema.ACTION_KEY!r}]['info'][{schema.SCENE_BOUNDS_INFO!r}]")
+        return schema.check_scene_bounds(bounds, f"features[{schema.ACTION_KEY!r}]['info'][{schema.SCENE_BOUNDS_INFO!r}]")
     except ValueError as e:
         raise DatasetContractError(str(e)) from None
 

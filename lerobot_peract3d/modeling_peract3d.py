@@ -4,7 +4,7 @@ losses plus the paper's (masked) occupancy/RGB reconstruction.
 Data path inside the policy, all on the batch's device and batched over samples and cameras:
   batch --observation.batch_to_points--> world points + colours (geometry)
   --(train: se3_augment, then color_augment if aug_color_prob > 0)--> voxelizer
-  --(train, "masked": random_patch_mask)--> network --> losses (forward) | argmax -> ActionCodec.decode (select_action)
+  --(train, "masked": random_patch_mask)--> network --> losses (forward) | decoding.decode_actions (select_action)
 
 The batch contract (keys, shapes, units) is observation.py's: `batch_to_points` reads every observation;
 training batches also carry schema.ACTION_KEY (B, 9), the next keyframe.
@@ -24,11 +24,13 @@ from lerobot_peract3d import schema
 from lerobot_peract3d.action_codec import ActionCodec
 from lerobot_peract3d.augmentation import AugmentationParams, color_augment, finger_augment, se3_augment
 from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
+from lerobot_peract3d.dataset_contract import resolve_config
+from lerobot_peract3d.decoding import decode_actions, full_translation_log_probs, view_shifts
 from lerobot_peract3d.losses import action_losses, occupancy_loss, rgb_loss, translation_loss
 from lerobot_peract3d.masking import random_patch_mask
 from lerobot_peract3d.network import NetworkConfig, NetworkInput, PerAct3DNetwork
 from lerobot_peract3d.observation import batch_to_points
-from lerobot_peract3d.voxelizer import Voxelizer, VoxelBatch, patch_major_to_ijk, raster_to_patch_major
+from lerobot_peract3d.voxelizer import Voxelizer, VoxelBatch, raster_to_patch_major
 
 @dataclass
 class Reconstruction:
@@ -49,11 +51,7 @@ class PerAct3DPolicy(PreTrainedPolicy):
 
     def __init__(self, config: PerAct3DConfig, dataset_stats: dict | None = None, dataset_meta=None, **kwargs):
         super().__init__(config)
-        if config.input_features:
-            config.validate_features()
-        if dataset_meta is not None:
-            config.adopt_dataset(dataset_meta)
-        config.fill_defaults()
+        resolve_config(config, dataset_meta)
         self.voxelizer = Voxelizer(config.scene_bounds, config.voxel_size, config.patch_size)
         self.codec = ActionCodec(config.scene_bounds, config.voxel_size, config.rotation_resolution_deg)
         self.model = PerAct3DNetwork(NetworkConfig.from_policy_config(config, self.codec.num_rotation_bins))
@@ -86,8 +84,7 @@ class PerAct3DPolicy(PreTrainedPolicy):
         if missing or unexpected:
             raise ValueError(f"{model_file} does not match its config.json: {len(missing)} weights missing "
                              f"{missing[:5]}, {len(unexpected)} unexpected {unexpected[:5]}; the config's sizes "
-                             f"(e.g. self_attn_layers) must be those the checkpoint was trained with; a checkpoint "
-                             f"with a `decoder` field: python -m lerobot_peract3d.upgrade_checkpoint")
+                             f"(e.g. self_attn_layers) must be those the checkpoint was trained with")
         return model
 
     def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None):
@@ -111,20 +108,20 @@ class PerAct3DPolicy(PreTrainedPolicy):
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
-        """(B, 9) next keyframe action (`_decode`).
+        """(B, 9) next keyframe action (decoding.decode_actions).
 
-        With inference_shifts K > 1 the K copies of the scene run as one batch: a sub-patch shift changes which
+        With inference_shifts S > 1 the S copies of the scene run as one batch: a sub-patch shift changes which
         patch and offset a point falls in, so the copies err differently, and their median translation drops
         a copy's outlier (measured on the validation demos: docs/results/inference_shifts.md)."""
         points, colors, valid, proprio, tasks = self._observation(batch)
-        k = self.config.inference_shifts
-        shifts = self._view_shifts().to(points)  # (K, 3) metres; K = 1: no shift
-        if k > 1:  # the copies as one batch, copy-major: (K * B, ...)
-            points = (points[None] + shifts[:, None, None]).flatten(0, 1)  # (K * B, N, 3)
-            colors, valid, proprio, tasks = colors.repeat(k, 1, 1), valid.repeat(k, 1), proprio.repeat(k, 1), tasks * k
+        s = self.config.inference_shifts
+        shifts = view_shifts(s, self.voxelizer.voxel_edge_m(), self.config.patch_size).to(points)  # (S, 3) metres
+        if s > 1:  # the copies as one batch, copy-major: (S * B, ...)
+            points = (points[None] + shifts[:, None, None]).flatten(0, 1)  # (S * B, N, 3)
+            colors, valid, proprio, tasks = colors.repeat(s, 1, 1), valid.repeat(s, 1), proprio.repeat(s, 1), tasks * s
         out = self._run_network(self.voxelizer(points, colors, valid), None, proprio, tasks, offset_patch=None,
                                 recon=False, top_patches=self.config.inference_patches)
-        return self._decode(out, shifts)
+        return decode_actions(out, shifts, self.codec, self.config)
 
     @torch.no_grad()
     def reconstruct(self, batch: dict[str, Tensor], hidden: Tensor | None = None) -> Reconstruction:
@@ -142,26 +139,16 @@ class PerAct3DPolicy(PreTrainedPolicy):
         out = self._run_network(vox.with_every_patch(), hidden, proprio, tasks, offset_patch=None, recon=True)
         occ = torch.sigmoid(out.occupancy_patch).reshape(b * n, 1) * torch.sigmoid(out.occupancy_voxel)
         return Reconstruction(voxels=vox, hidden=hidden, occupancy=occ.reshape(b, n * p3),
-                              rgb=out.rgb.reshape(b, n * p3, 3), translation_log_probs=out.translation_log_probs(),
-                              action=self._decode(out, torch.zeros(1, 3, device=points.device)))
+                              rgb=out.rgb.reshape(b, n * p3, 3), translation_log_probs=full_translation_log_probs(out),
+                              action=decode_actions(out, torch.zeros(1, 3, device=points.device), self.codec, cfg))
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
+        """The training loss (PerAct's action terms, plus reconstruction) and its parts, as LeRobot logs them."""
         cfg = self.config
         points, colors, valid, proprio, tasks = self._observation(batch)
-        if schema.ACTION_KEY not in batch:
-            raise KeyError(f"training batch has no {schema.ACTION_KEY!r} (the next keyframe action)")
-        action = batch[schema.ACTION_KEY].to(points.device, torch.float32)
-        if action.dim() == 3 and action.shape[1] == 1:  # (B, 1, 9) if someone asks for delta indices [0]
-            action = action[:, 0]
-        elif action.dim() == 1:
-            action = action[None]
-        self.codec.check(action)
+        action = self._training_action(batch, points.device)
         if self.training and cfg.augment:
-            points, action = se3_augment(points, action, cfg.scene_bounds, self.aug_params)
-            if cfg.aug_color_prob > 0:
-                colors = color_augment(points, colors, cfg.scene_bounds, self.aug_params)
-            if cfg.aug_finger_m > 0:
-                proprio = finger_augment(proprio, self.aug_params)
+            points, colors, proprio, action = self._augment(points, colors, proprio, action)
         vox = self.voxelizer(points, colors, valid)
         hidden = None
         if self.training and cfg.reconstruction == "masked":
@@ -173,8 +160,44 @@ class PerAct3DPolicy(PreTrainedPolicy):
         target_patch, target_offset = target_id // p3, target_id % p3
         recon = cfg.reconstruction != "none"
         out = self._run_network(vox, hidden, proprio, tasks, offset_patch=target_patch, recon=recon)
+        terms = self._loss_terms(out, vox, hidden, target, target_patch, target_offset)
+        weights = {"translation": cfg.translation_loss_weight, "rotation": cfg.rotation_loss_weight,
+                   "gripper": cfg.gripper_loss_weight, "collision": cfg.collision_loss_weight,
+                   "occupancy": cfg.occupancy_loss_weight, "rgb": cfg.rgb_loss_weight}
+        loss = sum(weights[k] * v for k, v in terms.items())
+        with torch.no_grad():
+            info = {k: float(v) for k, v in terms.items()}
+            info.update(self._training_metrics(out, vox, hidden, target, target_patch, target_offset))
+        return loss, info
 
-        # the samples the action losses average over: all, or the unmasked ones (mask_scope "reconstruction")
+    # ---------------------------------------------------------------- internals
+    def _training_action(self, batch: dict, device) -> Tensor:
+        """The batch's next-keyframe action as (B, 9), checked."""
+        if schema.ACTION_KEY not in batch:
+            raise KeyError(f"training batch has no {schema.ACTION_KEY!r} (the next keyframe action)")
+        action = batch[schema.ACTION_KEY].to(device, torch.float32)
+        if action.dim() == 3 and action.shape[1] == 1:  # (B, 1, 9) if someone asks for delta indices [0]
+            action = action[:, 0]
+        elif action.dim() == 1:
+            action = action[None]
+        self.codec.check(action)
+        return action
+
+    def _augment(self, points: Tensor, colors: Tensor, proprio: Tensor, action: Tensor):
+        """PerAct's SE(3) augmentation of the scene and its action together, then colour and finger augmentation."""
+        cfg = self.config
+        points, action = se3_augment(points, action, cfg.scene_bounds, self.aug_params)
+        if cfg.aug_color_prob > 0:
+            colors = color_augment(points, colors, cfg.scene_bounds, self.aug_params)
+        if cfg.aug_finger_m > 0:
+            proprio = finger_augment(proprio, self.aug_params)
+        return points, colors, proprio, action
+
+    def _loss_terms(self, out, vox: VoxelBatch, hidden: Tensor | None, target, target_patch: Tensor,
+                    target_offset: Tensor) -> dict[str, Tensor]:
+        """The unweighted loss terms. The action terms average over every sample, or with mask_scope
+        "reconstruction" over the unmasked ones."""
+        cfg = self.config
         kept, scale = None, 1.0
         if hidden is not None and cfg.mask_scope == "reconstruction":
             unmasked = ~hidden.any(-1)  # (B,)
@@ -191,35 +214,33 @@ class PerAct3DPolicy(PreTrainedPolicy):
                                    pick(target.gripper), pick(target.collision)))
         if scale != 1.0:
             terms = {k: v * scale for k, v in terms.items()}
-        if recon:
+        if cfg.reconstruction != "none":
             w = cfg.occupancy_class_weight
             terms["occupancy"] = occupancy_loss(out.occupancy_patch, vox.patch_occupied, out.occupancy_voxel,
                                                 vox.voxel_occupied, cfg.patch_occupancy_class_weight, w)
             terms["rgb"] = rgb_loss(out.rgb, vox.voxel_rgb, vox.voxel_occupied, w)
-        weights = {"translation": cfg.translation_loss_weight, "rotation": cfg.rotation_loss_weight,
-                   "gripper": cfg.gripper_loss_weight, "collision": cfg.collision_loss_weight,
-                   "occupancy": cfg.occupancy_loss_weight, "rgb": cfg.rgb_loss_weight}
-        loss = sum(weights[k] * v for k, v in terms.items())
+        return terms
 
-        with torch.no_grad():
-            info = {k: float(v) for k, v in terms.items()}
-            best_patch = out.translation_patch.argmax(-1)
-            info["translation_patch_accuracy"] = float((best_patch == target_patch).float().mean())
-            info["translation_offset_accuracy"] = float((out.translation_offset.argmax(-1) == target_offset).float().mean())
-            info["rotation_accuracy"] = float((out.rotation.argmax(-1) == target.rotation).float().mean())
-            info["gripper_accuracy"] = float((out.gripper.argmax(-1) == target.gripper).float().mean())
-            info["collision_accuracy"] = float((out.collision.argmax(-1) == target.collision).float().mean())
-            info["occupied_patches_per_sample"] = float(vox.patch_occupied.sum()) / vox.batch_size
-            if recon:
-                pred, true = out.occupancy_patch > 0, vox.patch_occupied
-                info["patch_occupancy_iou"] = float((pred & true).sum() / (pred | true).sum().clamp(min=1))
-                pred, true = out.occupancy_voxel > 0, vox.voxel_occupied
-                info["voxel_occupancy_iou"] = float((pred & true).sum() / (pred | true).sum().clamp(min=1))
-            if hidden is not None:
-                info["masked_samples"] = float(hidden.any(-1).float().mean())
-        return loss, info
+    def _training_metrics(self, out, vox: VoxelBatch, hidden: Tensor | None, target, target_patch: Tensor,
+                          target_offset: Tensor) -> dict[str, float]:
+        """Accuracies and reconstruction IoUs for LeRobot's training log."""
+        info = {
+            "translation_patch_accuracy": float((out.translation_patch.argmax(-1) == target_patch).float().mean()),
+            "translation_offset_accuracy": float((out.translation_offset.argmax(-1) == target_offset).float().mean()),
+            "rotation_accuracy": float((out.rotation.argmax(-1) == target.rotation).float().mean()),
+            "gripper_accuracy": float((out.gripper.argmax(-1) == target.gripper).float().mean()),
+            "collision_accuracy": float((out.collision.argmax(-1) == target.collision).float().mean()),
+            "occupied_patches_per_sample": float(vox.patch_occupied.sum()) / vox.batch_size,
+        }
+        if self.config.reconstruction != "none":
+            pred, true = out.occupancy_patch > 0, vox.patch_occupied
+            info["patch_occupancy_iou"] = float((pred & true).sum() / (pred | true).sum().clamp(min=1))
+            pred, true = out.occupancy_voxel > 0, vox.voxel_occupied
+            info["voxel_occupancy_iou"] = float((pred & true).sum() / (pred | true).sum().clamp(min=1))
+        if hidden is not None:
+            info["masked_samples"] = float(hidden.any(-1).float().mean())
+        return info
 
-    # ---------------------------------------------------------------- internals
     def _run_network(self, vox: VoxelBatch, hidden: Tensor | None, proprio: Tensor, tasks: list[str], *,
                      offset_patch: Tensor | None, recon: bool, top_patches: int | None = None):
         """The network on a voxelized batch: the encoder sees the occupied rows not hidden; with `recon`, every
@@ -232,48 +253,6 @@ class PerAct3DPolicy(PreTrainedPolicy):
                               visible=visible, hidden=hidden, proprio=proprio, texts=tasks)
         return self.model(inputs, offset_patch=offset_patch, top_patches=top_patches, occupancy=recon,
                           recon_rows=recon_rows)
-
-    def _view_shifts(self) -> Tensor:
-        """(K, 3) select_action's shifts, metres: zero, then half a patch along every axis with the signs of a
-        tetrahedron's corners (with 5 copies every axis is shifted both ways)."""
-        signs = torch.tensor([[0, 0, 0], [1, 1, 1], [-1, -1, 1], [-1, 1, -1], [1, -1, -1]], dtype=torch.float32)
-        return signs[: self.config.inference_shifts] * self.voxelizer.voxel_size() * (self.config.patch_size / 2)
-
-    def _decode(self, out, shifts: Tensor) -> Tensor:
-        """(K * B) copies' network outputs, copy-major, and their (K, 3) shifts -> (B, 9) actions.
-
-        Translation: per copy `_translation` (the best voxel's centre, or the window's mean), shifted back, the
-        median over copies, kept inside the scene bounds. Rotation, gripper, collision: the argmax of the copies'
-        summed log-probabilities."""
-        k = shifts.shape[0]
-        b = out.rotation.shape[0] // k
-        best = out.best_voxel()  # (K * B,) patch-major voxel ids
-        xyz = (self._translation(out, best).view(k, b, 3) - shifts[:, None]).median(0).values  # (B, 3)
-
-        def vote(logits: Tensor) -> Tensor:  # (K * B, ..., n) -> (B, ...)
-            return logits.log_softmax(-1).view(k, b, *logits.shape[1:]).sum(0).argmax(-1)
-
-        ijk = patch_major_to_ijk(best[:b], self.config.voxel_size, self.config.patch_size)  # (B, 3)
-        action = self.codec.decode(ijk, vote(out.rotation), vote(out.gripper), vote(out.collision))
-        lo, hi = torch.tensor(self.config.scene_bounds, device=xyz.device).view(2, 3)
-        action[:, schema.ACTION_SLICES["position"]] = torch.minimum(torch.maximum(xyz, lo), hi)  # shifted back inside
-        return action
-
-    def _translation(self, out, best: Tensor) -> Tensor:
-        """(B, 3) world position from log p(voxel) over the candidate patches' voxels and the best one's id (B,):
-        the centre of that voxel, or with translation_window_cm = r > 0 the probability-weighted mean of the
-        voxels within r of it. Why: a bar's grasp line is a ridge of nearly equal voxels, and its argmax lands
-        anywhere along it (docs/results/translation_window.md)."""
-        cfg = self.config
-        centre = self.codec.voxel_centre(patch_major_to_ijk(best, cfg.voxel_size, cfg.patch_size))
-        if cfg.translation_window_cm == 0:
-            return centre  # (B, 3)
-        ids = out.candidate_voxel_ids()  # (B, K p^3)
-        xyz = self.codec.voxel_centre(patch_major_to_ijk(ids, cfg.voxel_size, cfg.patch_size).flatten(0, 1))
-        xyz = xyz.view(*ids.shape, 3)  # (B, K p^3, 3)
-        near = (xyz - centre[:, None]).norm(dim=-1) <= cfg.translation_window_cm / 100 + 1e-6  # the best included
-        weights = out.candidate_log_probs().flatten(1).masked_fill(~near, float("-inf")).softmax(-1)  # (B, K p^3)
-        return (weights[..., None] * xyz).sum(1)
 
     def _observation(self, batch: dict) -> tuple[Tensor, Tensor, Tensor, Tensor, list[str]]:
         obs = batch_to_points(batch, self.config, next(self.parameters()).device)

@@ -1,12 +1,12 @@
 """PerceiverIO for PerAct with masked 3D reconstruction, shaped for CPU speed, in four stages:
 
-encode -> decode -> local -> heads.
+encode -> query_latents -> local -> heads.
 
 - encode: patchify = one linear map of each 5^3 x 10 patch (what PerAct's 5^3 stride-5 conv computes), applied
   only to the patches that hold points and are not masked; proprio is added to every token (PerAct tiles it over
   its voxels); 64 x 64 latents cross-attend to the tokens, the proprio token and the language tokens (1 head),
   then 6 self-attention layers (8 heads).
-- decode: an MAE-style single-head cross-attention of one query per patch (all P^3 = 8000) over the latents,
+- query_latents: an MAE-style single-head cross-attention of one query per patch (all P^3 = 8000) over the latents,
   query = positional embedding + proprio + content (the patch's own token if visible, `mask_token` if masked,
   `empty_token` if visible but empty). Every map of the query that is needed at all patches is linear, so the
   (B, P^3, d) query tensor is never built. It gives the occupancy logit of every patch and, at the patches that
@@ -22,7 +22,8 @@ encode -> decode -> local -> heads.
 - heads: translation log p(voxel) = log_softmax over patches + log_softmax over the patch's 125 offsets, a
   proper distribution over all 10^6 voxels whose cross-entropy needs offsets at the target patch only. At
   inference offsets are computed at the `top_patches` most likely patches (all of them when None, e.g. for
-  pictures). Rotation (3 x 72), gripper and collision logits come from an MLP over the pooled latents, proprio
+  pictures), and the most likely of their voxels is picked once (`NetworkOutput.best_candidate`; decoding.py
+  turns it into the action). Rotation (3 x 72), gripper and collision logits come from an MLP over the pooled latents, proprio
   and language, the local feature at the next position's patch (the target's in training, the chosen one at
   inference) and a global max-pool of the local decoder's conv features (as PerAct's heads read).
 Attention dropout applies in the encoder and latent layers; the decoder's (B, 8000, 64) attention map is left
@@ -97,31 +98,8 @@ class NetworkOutput:
     occupancy_voxel: Tensor | None  # (R, p^3) logits for the requested patch rows
     rgb: Tensor | None  # (R, p^3, 3) in (-1, 1) for the requested patch rows
     offset_patches: Tensor | None = None  # (B, K) patches the offsets were computed at (None: one given patch)
-
-    def candidate_log_probs(self) -> Tensor:
-        """(B, K, p^3) log p(voxel) at the candidate patches' voxels."""
-        if self.offset_patches is None:
-            raise ValueError("translation offsets were computed at one given patch per sample only")
-        lp_patch = self.translation_patch.log_softmax(-1).gather(1, self.offset_patches)  # (B, K)
-        return lp_patch[..., None] + self.translation_offset.log_softmax(-1)
-
-    def candidate_voxel_ids(self) -> Tensor:
-        """(B, K p^3) patch-major ids of the candidate patches' voxels, in candidate_log_probs' order."""
-        p3 = self.translation_offset.shape[-1]
-        offsets = torch.arange(p3, device=self.offset_patches.device)
-        return (self.offset_patches[..., None] * p3 + offsets).flatten(1)
-
-    def best_voxel(self) -> Tensor:
-        """(B,) patch-major id of the most likely voxel among the candidate patches' voxels."""
-        best = self.candidate_log_probs().flatten(1).argmax(-1)  # (B,) in [0, K p^3)
-        return self.candidate_voxel_ids().gather(1, best[:, None])[:, 0]
-
-    def translation_log_probs(self) -> Tensor:
-        """(B, G^3) log p(voxel) over patch-major voxel ids; needs offsets at every patch (top_patches=None)."""
-        if self.offset_patches is None or self.offset_patches.shape[1] != self.translation_patch.shape[1]:
-            raise ValueError("translation offsets were not computed at every patch (pass top_patches=None)")
-        lp = self.candidate_log_probs()
-        return lp.gather(1, self.offset_patches.argsort(1)[..., None].expand_as(lp)).flatten(1)
+    candidate_log_probs: Tensor | None = None  # (B, K, p^3) log p(voxel) at the candidate patches' voxels
+    best_candidate: Tensor | None = None  # (B,) the most likely of them, an index into the flattened K p^3
 
 
 class Attention(nn.Module):
@@ -199,7 +177,7 @@ class Encoded:
 
 @dataclass
 class Decoded:
-    """The patch queries' attention over the latents, in factorized form (see `decode`)."""
+    """The patch queries' attention over the latents, in factorized form (see `query_latents`)."""
 
     attn: Tensor  # (B, P^3, L_lat)
     values_out: Tensor  # (B, L_lat, d) values already mapped to the query space by dec_out
@@ -315,7 +293,7 @@ class PerAct3DNetwork(nn.Module):
         self.encoder = Block(dl, d, cfg.cross_heads, cfg.cross_dim_head, cfg.attn_dropout)
         self.layers = nn.ModuleList(Block(dl, dl, cfg.self_heads, cfg.self_dim_head, cfg.attn_dropout)
                                     for _ in range(cfg.self_attn_layers))
-        # decode: single-head cross-attention of patch queries over the latents, written out so the occupancy
+        # query_latents: single-head cross-attention of patch queries over the latents, written out so the occupancy
         # logits never materialize the (B, P^3, d) attention output
         self.mask_token = nn.Parameter(torch.randn(d) * 0.02)
         self.empty_token = nn.Parameter(torch.randn(d) * 0.02)
@@ -347,7 +325,7 @@ class PerAct3DNetwork(nn.Module):
         return patch occupancy logits. recon_rows (R,): rows of x's V rows to return per-voxel occupancy and RGB
         for (sorted by sample)."""
         enc = self.encode(x)
-        dec = self.decode(enc, x.patch_sample, x.patch_id, x.hidden, occupancy)
+        dec = self.query_latents(enc, x.patch_sample, x.patch_id, x.hidden, occupancy)
         loc = self.local(enc, dec, x.patch_features, x.patch_sample, x.patch_id)
         return self.heads(enc, dec, loc, x.patch_sample, x.patch_id, offset_patch, top_patches, recon_rows)
 
@@ -389,7 +367,7 @@ class PerAct3DNetwork(nn.Module):
         coord_bias = torch.einsum("dvc,vc->d", w_coord, self.voxel_in_patch)  # (d,)
         return tok + F.linear(self.patch_shift[patch_id], w_coord.sum(1), coord_bias)
 
-    def decode(self, enc: Encoded, patch_sample: Tensor, patch_id: Tensor, hidden: Tensor | None,
+    def query_latents(self, enc: Encoded, patch_sample: Tensor, patch_id: Tensor, hidden: Tensor | None,
                occupancy: bool) -> Decoded:
         """Every patch's query attends to the latents; with `occupancy`, the occupancy logit of every patch.
 
@@ -452,7 +430,7 @@ class PerAct3DNetwork(nn.Module):
         b, dev = enc.prop.shape[0], enc.prop.device
         if offset_patch is not None:  # training: teacher forcing at the target's patch
             local = loc.features(offset_patch[:, None])[:, 0]  # (B, hidden)
-            offsets, candidates = self.offset_head(local), None  # (B, p^3)
+            offsets, candidates, lp, best = self.offset_head(local), None, None, None  # (B, p^3)
         else:
             k = self.num_patches if top_patches is None else min(top_patches, self.num_patches)
             candidates = (loc.patch_logits.topk(k, -1).indices if k < self.num_patches
@@ -460,7 +438,8 @@ class PerAct3DNetwork(nn.Module):
             h = loc.features(candidates)  # (B, K, hidden)
             offsets = self.offset_head(h)  # (B, K, p^3)
             lp = loc.patch_logits.log_softmax(-1).gather(1, candidates)[..., None] + offsets.log_softmax(-1)
-            local = h[torch.arange(b, device=dev), lp.flatten(1).argmax(-1) // offsets.shape[-1]]  # (B, hidden)
+            best = lp.flatten(1).argmax(-1)  # (B,) in [0, K p^3)
+            local = h[torch.arange(b, device=dev), best // offsets.shape[-1]]  # (B, hidden)
         occ_voxel = rgb = None
         if recon_rows is not None:
             recon_features = self.refined_features(enc, dec, patch_sample[recon_rows], patch_id[recon_rows])  # (R, d)
@@ -472,7 +451,8 @@ class PerAct3DNetwork(nn.Module):
             translation_patch=loc.patch_logits, translation_offset=offsets,
             rotation=out[:, :3 * nb].reshape(b, 3, nb), gripper=out[:, 3 * nb:3 * nb + 2],
             collision=out[:, 3 * nb + 2:], occupancy_patch=dec.occupancy_logits,
-            occupancy_voxel=occ_voxel, rgb=rgb, offset_patches=candidates,
+            occupancy_voxel=occ_voxel, rgb=rgb, offset_patches=candidates, candidate_log_probs=lp,
+            best_candidate=best,
         )
 
     def refined_features(self, enc: Encoded, dec: Decoded, samples: Tensor, patches: Tensor) -> Tensor:

@@ -23,7 +23,6 @@ from lerobot_peract3d import schema
 from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
 from lerobot_peract3d.geometry import as_matrices, check_calibration, depth_to_world_points, valid_depth_mask
 
-FINGER_SCALE = 25.0  # robosuite Panda finger qpos spans ~[0, 0.04] m: scaled to ~[0, 1]
 # A sample whose median valid depth, all cameras together, is nearer than this is depth in another unit than
 # declared (metres read as millimetres put every point within millimetres of its camera, and a camera inside
 # the workspace then passes the in-workspace check): refused, never rescaled
@@ -44,6 +43,30 @@ def batch_to_points(batch: dict, cfg: PerAct3DConfig, device: torch.device | str
     """A LeRobot batch (see the module docstring) -> the fused point cloud, proprio and instructions, on `device`.
     Cameras of one image size are back-projected in one batched call. Raises, naming the key or camera, on
     anything unusable. `cfg.cameras` None fuses every camera the batch has RGB, depth and calibration for."""
+    cameras = _required_cameras(batch, cfg)
+    metres_per_unit = _depth_scale(batch, cfg, device)  # (B or 1, 1, 1, 1)
+    views = {cam: _camera_view(batch, cam, metres_per_unit, device) for cam in cameras}
+    sizes = {cam: v.rgb.shape[0] for cam, v in views.items()}
+    if len(set(sizes.values())) != 1:
+        raise ValueError(f"the cameras hold different batch sizes: {sizes}")
+    b = sizes[cameras[0]]
+    _check_depth_scale({cam: v.depth for cam, v in views.items()}, cfg, batch, b)
+    points, colors, valid = _fuse(views, cfg.max_depth_m)
+    _check_workspace(points, valid, views, cfg, batch)
+    return PointObservation(points=points, colors=colors, valid=valid, proprio=_proprio(batch, b, device),
+                            tasks=_tasks(batch, b))
+
+
+@dataclass
+class _CameraView:
+    rgb: Tensor  # (B, 3, H, W) float in [0, 1]
+    depth: Tensor  # (B, 1, H, W) metres
+    intrinsics: Tensor  # (B, 3, 3)
+    extrinsics: Tensor  # (B, 4, 4) camera-to-world
+
+
+def _required_cameras(batch: dict, cfg: PerAct3DConfig) -> list[str]:
+    """The cameras to fuse, once every key they and the state need is in the batch."""
     cameras = cfg.cameras if cfg.cameras is not None else schema.rgbd_cameras(batch)
     if not cameras:
         raise KeyError(f"batch has no camera with RGB, depth and calibration (have {sorted(batch)})")
@@ -52,62 +75,71 @@ def batch_to_points(batch: dict, cfg: PerAct3DConfig, device: torch.device | str
     for key in required:
         if key not in batch:
             raise KeyError(f"batch is missing {key!r} (peract3d reads {required})")
-    dev = device
-    metres_per_unit = _depth_scale(batch, cfg, dev)  # (B or 1, 1, 1, 1)
-    lo = torch.tensor(cfg.scene_bounds[:3], device=dev)
-    hi = torch.tensor(cfg.scene_bounds[3:], device=dev)
-    rgbs, depths, ks, ts = {}, {}, {}, {}
-    for cam in cameras:
-        rgb = _image(batch[schema.rgb_key(cam)], 3, schema.rgb_key(cam)).to(dev)  # (B, 3, H, W)
-        if rgb.dtype == torch.uint8:
-            rgb = rgb.float() / 255.0
-        depth = _image(batch[schema.depth_key(cam)], 1, schema.depth_key(cam)).to(dev, torch.float32)
-        if rgb.shape[0] != depth.shape[0] or rgb.shape[-2:] != depth.shape[-2:]:
-            raise ValueError(f"{schema.rgb_key(cam)} has shape {tuple(rgb.shape)} but {schema.depth_key(cam)} "
-                             f"has {tuple(depth.shape)}: image and depth must be the same size")
-        b = rgb.shape[0]
-        if b == 0:
-            raise ValueError(f"{schema.rgb_key(cam)} holds an empty batch (batch size 0)")
-        if not torch.isfinite(rgb).all():
-            raise ValueError(f"{schema.rgb_key(cam)} holds non-finite values (NaN or inf)")
-        ks[cam] = as_matrices(batch[schema.intrinsics_key(cam)], 3, schema.intrinsics_key(cam), b).to(dev)
-        ts[cam] = as_matrices(batch[schema.extrinsics_key(cam)], 4, schema.extrinsics_key(cam), b).to(dev)
-        check_calibration(ks[cam], ts[cam], rgb.shape[-2], rgb.shape[-1], schema.intrinsics_key(cam),
-                          schema.extrinsics_key(cam))
-        rgbs[cam], depths[cam] = rgb.float(), depth * metres_per_unit
-    sizes = {cam: rgbs[cam].shape[0] for cam in cameras}
-    if len(set(sizes.values())) != 1:
-        raise ValueError(f"the cameras hold different batch sizes: {sizes}")
-    b = rgbs[cameras[0]].shape[0]
-    _check_depth_scale(depths, cfg, batch, b)
-    groups = _cameras_by_size(cameras, rgbs)  # cameras of one H x W, back-projected together
-    points, valid, colors = [], [], []
-    for group in groups:
-        c, (h, w) = len(group), rgbs[group[0]].shape[-2:]
-        depth = torch.stack([depths[cam] for cam in group], 1).reshape(b * c, 1, h, w)  # (B*C, 1, H, W)
-        k = torch.stack([ks[cam] for cam in group], 1).flatten(0, 1)  # (B*C, 3, 3)
-        t = torch.stack([ts[cam] for cam in group], 1).flatten(0, 1)  # (B*C, 4, 4)
+    return list(cameras)
+
+
+def _camera_view(batch: dict, cam: str, metres_per_unit: Tensor, dev) -> _CameraView:
+    """One camera's images and calibration, checked: RGB in [0, 1], depth in metres."""
+    rgb = _image(batch[schema.rgb_key(cam)], 3, schema.rgb_key(cam)).to(dev)  # (B, 3, H, W)
+    if rgb.dtype == torch.uint8:
+        rgb = rgb.float() / 255.0
+    depth = _image(batch[schema.depth_key(cam)], 1, schema.depth_key(cam)).to(dev, torch.float32)
+    if rgb.shape[0] != depth.shape[0] or rgb.shape[-2:] != depth.shape[-2:]:
+        raise ValueError(f"{schema.rgb_key(cam)} has shape {tuple(rgb.shape)} but {schema.depth_key(cam)} "
+                         f"has {tuple(depth.shape)}: image and depth must be the same size")
+    b = rgb.shape[0]
+    if b == 0:
+        raise ValueError(f"{schema.rgb_key(cam)} holds an empty batch (batch size 0)")
+    if not torch.isfinite(rgb).all():
+        raise ValueError(f"{schema.rgb_key(cam)} holds non-finite values (NaN or inf)")
+    k = as_matrices(batch[schema.intrinsics_key(cam)], 3, schema.intrinsics_key(cam), b).to(dev)
+    t = as_matrices(batch[schema.extrinsics_key(cam)], 4, schema.extrinsics_key(cam), b).to(dev)
+    check_calibration(k, t, rgb.shape[-2], rgb.shape[-1], schema.intrinsics_key(cam), schema.extrinsics_key(cam))
+    return _CameraView(rgb=rgb.float(), depth=depth * metres_per_unit, intrinsics=k, extrinsics=t)
+
+
+def _fuse(views: dict[str, _CameraView], max_depth_m: float) -> tuple[Tensor, Tensor, Tensor]:
+    """Every camera's world points, colours in [-1, 1] and validity, (B, N, ...) in `views`' order; cameras of one
+    H x W are back-projected together."""
+    b = next(iter(views.values())).rgb.shape[0]
+    points, colors, valid = [], [], []
+    for group in _cameras_by_size(views):
+        c, (h, w) = len(group), views[group[0]].rgb.shape[-2:]
+        depth = torch.stack([views[cam].depth for cam in group], 1).reshape(b * c, 1, h, w)  # (B*C, 1, H, W)
+        k = torch.stack([views[cam].intrinsics for cam in group], 1).flatten(0, 1)  # (B*C, 3, 3)
+        t = torch.stack([views[cam].extrinsics for cam in group], 1).flatten(0, 1)  # (B*C, 4, 4)
         points.append(depth_to_world_points(depth, k, t).reshape(b, c * h * w, 3))  # (B, C*H*W, 3)
-        valid.append(valid_depth_mask(depth, cfg.max_depth_m).reshape(b, c * h * w))
-        rgb = torch.stack([rgbs[cam] for cam in group], 1)  # (B, C, 3, H, W)
+        valid.append(valid_depth_mask(depth, max_depth_m).reshape(b, c * h * w))
+        rgb = torch.stack([views[cam].rgb for cam in group], 1)  # (B, C, 3, H, W)
         colors.append(rgb.permute(0, 1, 3, 4, 2).reshape(b, c * h * w, 3) * 2.0 - 1.0)  # [-1, 1]
-    order = [cam for group in groups for cam in group]  # the points' camera order
-    points, valid, colors = torch.cat(points, 1), torch.cat(valid, 1), torch.cat(colors, 1)  # (B, N, ...)
+    return torch.cat(points, 1), torch.cat(colors, 1), torch.cat(valid, 1)  # (B, N, ...)
+
+
+def _check_workspace(points: Tensor, valid: Tensor, views: dict[str, _CameraView], cfg: PerAct3DConfig,
+                     batch: dict) -> None:
+    """Every sample has a valid point inside the scene bounds; else an error with each camera's counts."""
+    lo = torch.tensor(cfg.scene_bounds[:3], device=points.device)
+    hi = torch.tensor(cfg.scene_bounds[3:], device=points.device)
     usable = valid & ((points >= lo) & (points < hi)).all(-1)
     empty = (~usable.any(-1)).nonzero().flatten()
-    if empty.numel():
-        i = int(empty[0])
-        counts, start = [], 0
-        for cam in order:
-            n = rgbs[cam].shape[-2] * rgbs[cam].shape[-1]
-            counts.append((cam, int(valid[i, start:start + n].sum()), int(usable[i, start:start + n].sum())))
-            start += n
-        raise ValueError(
-            f"sample {i} has no valid depth point inside the workspace {tuple(cfg.scene_bounds)}: per camera, "
-            + ", ".join(f"{schema.depth_key(cam)}: {nv} valid pixels, {nu} in the workspace" for cam, nv, nu in counts)
-            + f" (depth all zero, negative or NaN, depth in another unit than {_declared_unit(batch, cfg)}, or extrinsics that put the "
-            "cameras elsewhere)")
+    if not empty.numel():
+        return
+    i = int(empty[0])
+    order = [cam for group in _cameras_by_size(views) for cam in group]
+    counts, start = [], 0
+    for cam in order:  # the points' camera order
+        n = views[cam].rgb.shape[-2] * views[cam].rgb.shape[-1]
+        counts.append((cam, int(valid[i, start:start + n].sum()), int(usable[i, start:start + n].sum())))
+        start += n
+    raise ValueError(
+        f"sample {i} has no valid depth point inside the workspace {tuple(cfg.scene_bounds)}: per camera, "
+        + ", ".join(f"{schema.depth_key(cam)}: {nv} valid pixels, {nu} in the workspace" for cam, nv, nu in counts)
+        + f" (depth all zero, negative or NaN, depth in another unit than {_declared_unit(batch, cfg)}, or extrinsics "
+        "that put the cameras elsewhere)")
 
+
+def _proprio(batch: dict, b: int, dev) -> Tensor:
+    """(B, 4) PerAct's proprio from the state: gripper open, the two fingers (scaled), time."""
     state = batch[schema.STATE_KEY].to(dev, torch.float32)
     if state.dim() == 1:
         state = state[None]
@@ -116,9 +148,12 @@ def batch_to_points(batch: dict, cfg: PerAct3DConfig, device: torch.device | str
     if not torch.isfinite(state).all():
         raise ValueError(f"{schema.STATE_KEY} holds non-finite values (NaN or inf)")
     sl = schema.STATE_SLICES
-    proprio = torch.cat([state[:, sl["gripper_open"]], state[:, sl["fingers"]] * FINGER_SCALE,
-                         state[:, sl["time"]]], -1)  # (B, 4) PerAct's proprio
+    return torch.cat([state[:, sl["gripper_open"]], state[:, sl["fingers"]] * schema.FINGER_SCALE,
+                      state[:, sl["time"]]], -1)
 
+
+def _tasks(batch: dict, b: int) -> list[str]:
+    """The B instructions (one string is every sample's)."""
     if "task" not in batch:
         raise KeyError("batch has no 'task' (the language instruction, list[str]); LeRobot datasets and envs "
                        "provide it: check the dataset's tasks or the env's task_description")
@@ -130,8 +165,7 @@ def batch_to_points(batch: dict, cfg: PerAct3DConfig, device: torch.device | str
         tasks = tasks * b
     if len(tasks) != b:
         raise ValueError(f"'task' has {len(tasks)} instructions for a batch of {b}")
-    return PointObservation(points=points, colors=colors, valid=valid, proprio=proprio, tasks=tasks)
-
+    return tasks
 
 
 def _image(x: Tensor, channels: int, key: str) -> Tensor:
@@ -169,11 +203,11 @@ def _declared_unit(batch: dict, cfg: PerAct3DConfig) -> str:
     return f"the batch's {schema.DEPTH_SCALE_KEY}" if schema.DEPTH_SCALE_KEY in batch else f"depth_unit={cfg.depth_unit!r}"
 
 
-def _cameras_by_size(cameras: list[str], rgbs: dict[str, Tensor]) -> list[list[str]]:
+def _cameras_by_size(views: dict[str, _CameraView]) -> list[list[str]]:
     """The cameras grouped by image size, groups in order of their first camera."""
     groups: dict[tuple[int, int], list[str]] = {}
-    for cam in cameras:
-        groups.setdefault(tuple(rgbs[cam].shape[-2:]), []).append(cam)
+    for cam, view in views.items():
+        groups.setdefault(tuple(view.rgb.shape[-2:]), []).append(cam)
     return list(groups.values())
 
 

@@ -6,6 +6,8 @@ written once. Nothing here imports torch, robosuite or lerobot: the plugin's reg
 
 from __future__ import annotations
 
+import math
+
 CAMERAS: tuple[str, ...] = ("front", "left_shoulder", "right_shoulder", "wrist")
 IMAGE_HEIGHT = 128
 IMAGE_WIDTH = 128
@@ -63,6 +65,16 @@ def intrinsics_key(cam: str) -> str:
 
 def extrinsics_key(cam: str) -> str:
     return f"observation.{cam}_extrinsics"
+
+
+def check_scene_bounds(bounds, name: str) -> list[float]:
+    """`bounds` as 6 floats (x_min, y_min, z_min, x_max, y_max, z_max), each max above its min."""
+    values = [float(x) for x in bounds]
+    if len(values) != 6 or not all(math.isfinite(x) for x in values) or any(
+            values[i + 3] <= values[i] for i in range(3)):
+        raise ValueError(f"{name} must be 6 finite numbers (x_min, y_min, z_min, x_max, y_max, z_max) with each max "
+                         f"above its min; got {list(bounds)}")
+    return values
 
 
 def rgbd_cameras(features) -> list[str]:
@@ -124,6 +136,7 @@ STATE_DIM = len(STATE_NAMES)
 STATE_SLICES = {"eef_pos": slice(0, 3), "eef_quat": slice(3, 7), "gripper_open": slice(7, 8),
                 "fingers": slice(8, 10), "time": slice(10, 11)}
 FINGER_TRAVEL_M = 0.04  # the Panda's finger joints: left in [0, 0.04] m, right in [-0.04, 0]
+FINGER_SCALE = 1.0 / FINGER_TRAVEL_M  # the proprio's finger positions: metres scaled to ~[0, 1]
 
 # The keyframe action: absolute world-frame grip-site pose of the next keyframe.
 ACTION_NAMES: tuple[str, ...] = ("x", "y", "z", "qx", "qy", "qz", "qw", "gripper_open", "ignore_collision")

@@ -46,7 +46,7 @@ def load_frame(root: Path, frame: int, episode: int | None, repo_id: str | None)
     return torch.utils.data.default_collate([ds[index]]), index
 
 
-def main(argv=None) -> int:
+def parse_args(argv=None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog="python -m lerobot_peract3d.visualize", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", type=Path, required=True, help="a pretrained_model folder (config.json, "
@@ -58,25 +58,16 @@ def main(argv=None) -> int:
     ap.add_argument("--mask-seed", type=int, default=0, help="seed of the random patch mask of panel (c)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", type=Path, default=Path("fig.png"))
-    args = ap.parse_args(argv)
+    return ap.parse_args(argv)
 
-    if not (args.checkpoint / "config.json").is_file():
-        print(f"error: {args.checkpoint} holds no config.json (pass a pretrained_model folder)", file=sys.stderr)
-        return 2
-    if not (args.dataset / "meta" / "info.json").is_file():
-        print(f"error: no LeRobot dataset at {args.dataset}", file=sys.stderr)
-        return 2
 
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+def reconstruct_frame(args: argparse.Namespace):
+    """The policy, the frame's batch (through the checkpoint's preprocessor when it has one), its reconstruction
+    without and with a random patch mask, and the frame's index."""
     import torch
 
-    from lerobot_peract3d import schema
     from lerobot_peract3d.masking import random_patch_mask
     from lerobot_peract3d.modeling_peract3d import PerAct3DPolicy
-    from lerobot_peract3d.voxelizer import patch_major_to_ijk
 
     torch.set_num_threads(args.threads)
     policy = PerAct3DPolicy.from_pretrained(args.checkpoint)
@@ -88,89 +79,128 @@ def main(argv=None) -> int:
 
         pre, _ = make_pre_post_processors(cfg, pretrained_path=str(args.checkpoint))
         batch = pre(batch)
-
     gen = torch.Generator().manual_seed(args.mask_seed)
     n_patches = (cfg.voxel_size // cfg.patch_size) ** 3
     hidden = random_patch_mask(1, n_patches, cfg.mask_ratio, 1.0, generator=gen)
-    full = policy.reconstruct(batch)
-    masked = policy.reconstruct(batch, hidden)
+    return policy, batch, policy.reconstruct(batch), policy.reconstruct(batch, hidden), index
 
-    g, p = cfg.voxel_size, cfg.patch_size
-    lo, hi = np.array(cfg.scene_bounds[:3]), np.array(cfg.scene_bounds[3:])
-    centres = lo + (patch_major_to_ijk(torch.arange(g**3), g, p).numpy() + 0.5) * (hi - lo) / g  # (G^3, 3)
-    vox = full.voxels
-    true = vox.occupancy.reshape(-1).numpy()  # (G^3,) patch-major
-    in_rgb = np.zeros((g**3, 3), np.float32)
-    rows = (vox.patch_id[:, None] * p**3 + torch.arange(p**3)[None]).reshape(-1).numpy()
-    in_rgb[rows] = vox.voxel_rgb.reshape(-1, 3).numpy()
 
-    def f1(pred: np.ndarray) -> float:
-        return 2 * float((pred & true).sum()) / max(int(pred.sum() + true.sum()), 1)
+class Figure:
+    """The four 3D panels over the policy's grid: voxel centres in world metres, the input's occupancy."""
 
-    rng = np.random.default_rng(0)
-    fig = plt.figure(figsize=(16, 4.6))
+    def __init__(self, cfg, full):
+        import matplotlib
 
-    def panel(k: int, title: str):
-        ax = fig.add_subplot(1, 4, k, projection="3d")
-        ax.set_xlim(lo[0], hi[0])
-        ax.set_ylim(lo[1], hi[1])
-        ax.set_zlim(lo[2], hi[2])
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        import torch
+
+        from lerobot_peract3d.voxelizer import patch_major_to_ijk
+
+        g, p = cfg.voxel_size, cfg.patch_size
+        self.lo, self.hi = np.array(cfg.scene_bounds[:3]), np.array(cfg.scene_bounds[3:])
+        self.centres = self.lo + (patch_major_to_ijk(torch.arange(g**3), g, p).numpy() + 0.5) * (self.hi - self.lo) / g
+        vox = full.voxels
+        self.true = vox.occupancy.reshape(-1).numpy()  # (G^3,) patch-major
+        self.input_rgb = np.zeros((g**3, 3), np.float32)
+        rows = (vox.patch_id[:, None] * p**3 + torch.arange(p**3)[None]).reshape(-1).numpy()
+        self.input_rgb[rows] = vox.voxel_rgb.reshape(-1, 3).numpy()
+        self.plt, self.fig = plt, plt.figure(figsize=(16, 4.6))
+        self.rng = np.random.default_rng(0)
+
+    def f1(self, pred: np.ndarray) -> float:
+        return 2 * float((pred & self.true).sum()) / max(int(pred.sum() + self.true.sum()), 1)
+
+    def panel(self, k: int, title: str):
+        ax = self.fig.add_subplot(1, 4, k, projection="3d")
+        ax.set_xlim(self.lo[0], self.hi[0])
+        ax.set_ylim(self.lo[1], self.hi[1])
+        ax.set_zlim(self.lo[2], self.hi[2])
         ax.set_box_aspect((1, 1, 1))
         ax.view_init(elev=25, azim=200)
-        ax.set_xlabel("x (m)", fontsize=7)
-        ax.set_ylabel("y (m)", fontsize=7)
-        ax.set_zlabel("z (m)", fontsize=7)
+        for set_label, name in ((ax.set_xlabel, "x"), (ax.set_ylabel, "y"), (ax.set_zlabel, "z")):
+            set_label(f"{name} (m)", fontsize=7)
         ax.tick_params(labelsize=6)
         ax.set_title(title, fontsize=9)
         return ax
 
-    def voxels(ax, ids: np.ndarray, colours: np.ndarray, size: float = 2.0, alpha: float = 1.0):
-        keep = _subsample(len(ids), MAX_POINTS, rng)
-        c = centres[ids[keep]]
+    def voxels(self, ax, ids: np.ndarray, colours: np.ndarray, size: float = 2.0, alpha: float = 1.0) -> None:
+        keep = _subsample(len(ids), MAX_POINTS, self.rng)
+        c = self.centres[ids[keep]]
         ax.scatter(c[:, 0], c[:, 1], c[:, 2], c=colours[keep], s=size, marker="s", linewidths=0, alpha=alpha,
                    depthshade=False)
 
-    occ_ids = np.nonzero(true)[0]
-    voxels(panel(1, f"(a) input: {len(occ_ids)} occupied voxels of {g}^3"), occ_ids,
-           np.clip((in_rgb[occ_ids] + 1) / 2, 0, 1))
-    untrained = " (reconstruction untrained: 'none')" if cfg.reconstruction == "none" else ""
-    for k, (rec, name) in enumerate(((full, "(b) reconstruction, no masking"),
-                                     (masked, f"(c) reconstruction, {cfg.mask_ratio:.0%} of patches masked")), 2):
-        pred = (rec.occupancy[0] > 0.5).numpy()
-        ids = np.nonzero(pred)[0]
-        rgb = np.clip((rec.rgb[0].numpy()[ids] + 1) / 2, 0, 1)
-        voxels(panel(k, f"{name}{untrained}\n{len(ids)} voxels p>0.5, F1 vs input {f1(pred):.2f}"), ids, rgb)
+    def occupied(self) -> np.ndarray:
+        return np.nonzero(self.true)[0]
 
-    ax = panel(4, "")
-    ax.computed_zorder = False  # draw the markers on top of the voxels
-    lp = full.translation_log_probs[0]
-    top = lp.topk(min(HEATMAP_VOXELS, lp.numel())).indices.numpy()
-    prob = lp.exp().numpy()
-    top = top[prob[top] >= prob[top[0]] * 1e-3]  # the voxels within 3 decades of the best
-    voxels(ax, occ_ids, np.full((len(occ_ids), 3), 0.6), size=1.0, alpha=0.12)
-    c = centres[top]
-    sc = ax.scatter(c[:, 0], c[:, 1], c[:, 2], c=np.log10(prob[top]), cmap="plasma", s=10, marker="s",
-                    linewidths=0, depthshade=False, zorder=2)
-    chosen = full.action[0, :3].numpy()
-    target = batch[schema.ACTION_KEY][0, :3].float().numpy()
-    ax.scatter(*chosen, marker="*", s=260, c="cyan", edgecolors="k", depthshade=False, zorder=4,
-               label="chosen voxel")
-    ax.scatter(*target, marker="X", s=140, c="lime", edgecolors="k", depthshade=False, zorder=3,
-               label="next keyframe")
-    err_cm = float(np.linalg.norm(chosen - target) * 100)
-    ax.set_title(f"(d) translation: {len(top)} voxels with p > 1e-3 max\nchosen vs next keyframe: {err_cm:.1f} cm",
-                 fontsize=9)
-    ax.legend(fontsize=7, loc="upper left")
-    fig.colorbar(sc, ax=ax, shrink=0.6, pad=0.12, label="log10 p(voxel)")
+    def reconstruction_panels(self, cfg, full, masked) -> None:
+        """(a) the input grid, (b) and (c) its reconstruction without and with masking."""
+        occ_ids = self.occupied()
+        self.voxels(self.panel(1, f"(a) input: {len(occ_ids)} occupied voxels of {cfg.voxel_size}^3"), occ_ids,
+                    np.clip((self.input_rgb[occ_ids] + 1) / 2, 0, 1))
+        untrained = " (reconstruction untrained: 'none')" if cfg.reconstruction == "none" else ""
+        for k, (rec, name) in enumerate(((full, "(b) reconstruction, no masking"),
+                                         (masked, f"(c) reconstruction, {cfg.mask_ratio:.0%} of patches masked")), 2):
+            pred = (rec.occupancy[0] > 0.5).numpy()
+            ids = np.nonzero(pred)[0]
+            rgb = np.clip((rec.rgb[0].numpy()[ids] + 1) / 2, 0, 1)
+            self.voxels(self.panel(k, f"{name}{untrained}\n{len(ids)} voxels p>0.5, F1 vs input {self.f1(pred):.2f}"),
+                        ids, rgb)
+
+    def translation_panel(self, full, target: np.ndarray) -> float:
+        """(d) the translation distribution's most likely voxels, the chosen position and the next keyframe's;
+        returns the chosen position's error, cm."""
+        ax = self.panel(4, "")
+        ax.computed_zorder = False  # draw the markers on top of the voxels
+        lp = full.translation_log_probs[0]
+        top = lp.topk(min(HEATMAP_VOXELS, lp.numel())).indices.numpy()
+        prob = lp.exp().numpy()
+        top = top[prob[top] >= prob[top[0]] * 1e-3]  # the voxels within 3 decades of the best
+        occ_ids = self.occupied()
+        self.voxels(ax, occ_ids, np.full((len(occ_ids), 3), 0.6), size=1.0, alpha=0.12)
+        c = self.centres[top]
+        sc = ax.scatter(c[:, 0], c[:, 1], c[:, 2], c=np.log10(prob[top]), cmap="plasma", s=10, marker="s",
+                        linewidths=0, depthshade=False, zorder=2)
+        chosen = full.action[0, :3].numpy()
+        ax.scatter(*chosen, marker="*", s=260, c="cyan", edgecolors="k", depthshade=False, zorder=4,
+                   label="chosen voxel")
+        ax.scatter(*target, marker="X", s=140, c="lime", edgecolors="k", depthshade=False, zorder=3,
+                   label="next keyframe")
+        err_cm = float(np.linalg.norm(chosen - target) * 100)
+        ax.set_title(f"(d) translation: {len(top)} voxels with p > 1e-3 max\nchosen vs next keyframe: {err_cm:.1f} cm",
+                     fontsize=9)
+        ax.legend(fontsize=7, loc="upper left")
+        self.fig.colorbar(sc, ax=ax, shrink=0.6, pad=0.12, label="log10 p(voxel)")
+        return err_cm
+
+    def save(self, title: str, out: Path) -> None:
+        self.fig.suptitle(title, fontsize=9)
+        self.fig.tight_layout()
+        out.parent.mkdir(parents=True, exist_ok=True)
+        self.fig.savefig(out, dpi=110)
+        self.plt.close(self.fig)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    if not (args.checkpoint / "config.json").is_file():
+        print(f"error: {args.checkpoint} holds no config.json (pass a pretrained_model folder)", file=sys.stderr)
+        return 2
+    if not (args.dataset / "meta" / "info.json").is_file():
+        print(f"error: no LeRobot dataset at {args.dataset}", file=sys.stderr)
+        return 2
+    from lerobot_peract3d import schema
+
+    policy, batch, full, masked, index = reconstruct_frame(args)
+    cfg = policy.config
+    fig = Figure(cfg, full)
+    fig.reconstruction_panels(cfg, full, masked)
+    err_cm = fig.translation_panel(full, batch[schema.ACTION_KEY][0, :3].float().numpy())
     task = batch["task"][0] if isinstance(batch.get("task"), list) else batch.get("task")
-    fig.suptitle(f"{args.checkpoint}  |  frame {index}: \"{task}\"  |  reconstruction={cfg.reconstruction}, "
-                 f"grid {g}^3", fontsize=9)
-    fig.tight_layout()
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(args.out, dpi=110)
-    plt.close(fig)
-    print(f"frame {index}: {len(occ_ids)} occupied voxels; reconstruction F1 no mask "
-          f"{f1((full.occupancy[0] > 0.5).numpy()):.3f}, masked {f1((masked.occupancy[0] > 0.5).numpy()):.3f}; "
+    fig.save(f"{args.checkpoint}  |  frame {index}: \"{task}\"  |  reconstruction={cfg.reconstruction}, "
+             f"grid {cfg.voxel_size}^3", args.out)
+    print(f"frame {index}: {len(fig.occupied())} occupied voxels; reconstruction F1 no mask "
+          f"{fig.f1((full.occupancy[0] > 0.5).numpy()):.3f}, masked {fig.f1((masked.occupancy[0] > 0.5).numpy()):.3f}; "
           f"translation error {err_cm:.1f} cm -> {args.out}")
     return 0
 

@@ -152,7 +152,7 @@ class Voxelizer:
         self.bounds = tuple(float(x) for x in bounds)
         self.grid, self.patch = grid, patch
 
-    def voxel_size(self) -> Tensor:
+    def voxel_edge_m(self) -> Tensor:
         """(3,) edge length of a voxel per axis, metres."""
         lo, hi = torch.tensor(self.bounds[:3]), torch.tensor(self.bounds[3:])
         return (hi - lo) / self.grid

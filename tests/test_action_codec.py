@@ -29,7 +29,7 @@ def test_round_trip(grid):
     lo = torch.tensor(schema.WORKSPACE_BOUNDS[:3], dtype=torch.float64)
     size = (torch.tensor(schema.WORKSPACE_BOUNDS[3:], dtype=torch.float64) - lo) / grid
     assert torch.equal(tg.voxel, torch.floor((action[:, :3].double() - lo) / size).long())  # the containing voxel
-    back = codec.decode(tg.voxel, tg.rotation, tg.gripper, tg.collision)
+    back = codec.action_from_classes(tg.voxel, tg.rotation, tg.gripper, tg.collision)
     assert back.shape == (500, schema.ACTION_DIM)
     half_voxel = (torch.tensor(schema.WORKSPACE_BOUNDS[3:]) - torch.tensor(schema.WORKSPACE_BOUNDS[:3])) / grid / 2
     assert ((back[:, :3] - action[:, :3]).abs() <= half_voxel + 1e-5).all()

@@ -9,7 +9,7 @@ from scipy.spatial.transform import Rotation
 from lerobot_peract3d import schema
 from lerobot_peract3d.augmentation import AugmentationParams, color_augment, finger_augment, se3_augment
 from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
-from lerobot_peract3d.observation import FINGER_SCALE
+from lerobot_peract3d.schema import FINGER_SCALE
 
 PERACT = AugmentationParams.from_policy_config(PerAct3DConfig(device="cpu"))  # PerAct's ranges
 

@@ -9,6 +9,7 @@ from synthetic_scene import frame, to_policy_batch
 
 from lerobot_peract3d import schema
 from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
+from lerobot_peract3d.decoding import full_translation_log_probs
 from lerobot_peract3d.losses import (
     suggest_occupancy_weights, translation_loss, weighted_bce, rgb_loss,
 )
@@ -42,7 +43,7 @@ def test_network_shapes():
     assert out.rotation.shape == (3, 3, 72) and out.gripper.shape == (3, 2) and out.collision.shape == (3, 2)
     assert net(x).occupancy_patch is None  # patch occupancy only when asked for
     full = net(x)  # inference layout: offsets at every patch, a distribution over all 8000 voxels
-    lp = full.translation_log_probs()
+    lp = full_translation_log_probs(full)
     assert lp.shape == (3, 20**3)
     torch.testing.assert_close(lp.exp().sum(-1), torch.ones(3))
 
@@ -177,13 +178,14 @@ def test_row_decoding_matches_all_patch_decoding():
     torch.testing.assert_close(rows.translation_offset, full.translation_offset[torch.arange(2), target])
     torch.testing.assert_close(rows.translation_patch, full.translation_patch)
     # the top-3 candidates are the 3 best patches; their voxels' log-probs are the full distribution's, and
-    # best_voxel is the argmax over them (over everything when every patch is a candidate)
-    lp = full.translation_log_probs()
+    # best_candidate is the argmax over them (over everything when every patch is a candidate)
+    lp = full_translation_log_probs(full)
     assert torch.equal(top.offset_patches, full.translation_patch.topk(3, -1).indices)
     ids = (top.offset_patches[..., None] * 125 + torch.arange(125)).flatten(1)  # (2, 375)
-    torch.testing.assert_close(top.candidate_log_probs().flatten(1), lp.gather(1, ids))
-    assert torch.equal(top.best_voxel(), ids.gather(1, lp.gather(1, ids).argmax(-1, keepdim=True))[:, 0])
-    assert torch.equal(full.best_voxel(), lp.argmax(-1))
+    torch.testing.assert_close(top.candidate_log_probs.flatten(1), lp.gather(1, ids))
+    assert torch.equal(ids.gather(1, top.best_candidate[:, None]), ids.gather(1, lp.gather(1, ids).argmax(-1, keepdim=True)))
+    every = (full.offset_patches[..., None] * 125 + torch.arange(125)).flatten(1)  # (2, 8000)
+    assert torch.equal(every.gather(1, full.best_candidate[:, None])[:, 0], lp.argmax(-1))
 
 
 def test_patch_occupancy_equals_the_naive_decoder():
@@ -339,28 +341,41 @@ def test_mask_scope_reconstruction_trains_the_action_on_unmasked_samples_only():
 
 def test_shifted_copies_give_the_median_translation_and_summed_log_probs():
     """inference_shifts=3: select_action runs the three shifted copies as one batch; its translation is the
-    coordinate-wise median of the copies' plain passes shifted back, and every other head the argmax of the
-    copies' summed log-probabilities. Even counts are refused (no single median)."""
-    policy = tiny_policy(inference_shifts=3).eval()
+    coordinate-wise median of the copies' own best voxels (their centres, shifted back), and every other head the
+    argmax of the copies' summed log-probabilities. Expected values are computed here from each copy's network
+    output alone. Even counts are refused (no single median)."""
+    from scipy.spatial.transform import Rotation
+
+    policy = tiny_policy(inference_shifts=3, translation_window_cm=0.0).eval()
     batch = to_policy_batch([frame(seed=0), frame(box_centre=(0.1, -0.1, 0.95), seed=1)])
     got = policy.select_action(batch)  # (2, 9)
     points, colors, valid, proprio, tasks = policy._observation(batch)
-    shifts = policy._view_shifts()
-    half_patch = policy.voxelizer.voxel_size() * policy.config.patch_size / 2
-    torch.testing.assert_close(shifts[1].abs(), half_patch)
+    cfg = policy.config
+    lo, hi = torch.tensor(cfg.scene_bounds, dtype=torch.float64).view(2, 3)
+    edge = (hi - lo) / cfg.voxel_size  # (3,) metres
+    half_patch = (edge * cfg.patch_size / 2).float()
+    shifts = torch.tensor([[0, 0, 0], [1, 1, 1], [-1, -1, 1]]) * half_patch  # none, then two tetrahedron corners
     xyz, logp = [], {"rotation": 0, "gripper": 0, "collision": 0}
     for d in shifts:  # each copy as its own plain pass
         out = policy._run_network(policy.voxelizer(points + d, colors, valid), None, proprio, tasks,
-                                  offset_patch=None, recon=False, top_patches=policy.config.inference_patches)
-        xyz.append(policy._decode(out, torch.zeros(1, 3))[:, :3] - d)
+                                  offset_patch=None, recon=False, top_patches=cfg.inference_patches)
+        lp = out.translation_patch.log_softmax(-1).gather(1, out.offset_patches)[..., None] + \
+            out.translation_offset.log_softmax(-1)  # (B, K, p^3)
+        best = lp.flatten(1).argmax(-1)  # (B,)
+        patch = out.offset_patches.gather(1, (best // cfg.patch_size**3)[:, None])[:, 0]
+        ijk = patch_major_to_ijk(patch * cfg.patch_size**3 + best % cfg.patch_size**3, cfg.voxel_size, cfg.patch_size)
+        xyz.append((lo + (ijk.double() + 0.5) * edge).float() - d)
         for head in logp:
             logp[head] = logp[head] + getattr(out, head).log_softmax(-1)
     xyz = torch.stack(xyz)  # (3, B, 3)
     assert (xyz != xyz[:1]).any(), "the copies agree everywhere: the median is not exercised"
     torch.testing.assert_close(got[:, :3], xyz.median(0).values)
-    expected = policy.codec.decode(torch.zeros(2, 3, dtype=torch.long), logp["rotation"].argmax(-1),
-                                   logp["gripper"].argmax(-1), logp["collision"].argmax(-1))
-    torch.testing.assert_close(got[:, 3:], expected[:, 3:])
+    euler = logp["rotation"].argmax(-1).double().numpy() * cfg.rotation_resolution_deg  # (B, 3) bin centres
+    quat = torch.from_numpy(Rotation.from_euler("xyz", euler, degrees=True).as_quat()).float()
+    quat = torch.where(quat[:, 3:] < 0, -quat, quat)  # PerAct's sign: w >= 0
+    torch.testing.assert_close(got[:, 3:7], quat)
+    torch.testing.assert_close(got[:, 7], logp["gripper"].argmax(-1).float())
+    torch.testing.assert_close(got[:, 8], logp["collision"].argmax(-1).float())
     for bad in (2, 4):
         with pytest.raises(ValueError, match="inference_shifts must be one of"):
             PerAct3DConfig(inference_shifts=bad)
