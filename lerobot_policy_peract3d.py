@@ -5,4 +5,4 @@ no robosuite and no model code is imported here.
 """
 
 import lerobot_peract3d.configuration_peract3d  # noqa: F401  (registers PerAct3DConfig as "peract3d")
-import lerobot_peract3d.sim.env_config  # noqa: F401  (registers RobosuiteDrawerEnv as "robosuite_drawer")
+import lerobot_peract3d.sim.drawer.env_config  # noqa: F401  (registers RobosuiteDrawerEnv as "robosuite_drawer")

@@ -1,5 +1,6 @@
-"""What the benchmarks share: running a CLI step, a lerobot-eval cell and its Wilson interval, the seed ranges and
-the recorded demo sets, and the checks that a reused training is the one a table says it is.
+"""What the benchmarks share: the Table I rows, running a CLI step, the lerobot-train command, a lerobot-eval cell
+and its Wilson interval, the seed ranges and the recorded demo sets, and the checks that a reused training is the
+one a table says it is.
 
 Seeds: training demos 0-9 (`TRAIN_SEED`), validation demos from 1000 (`VALIDATION_SEED`: two sets of 20, the
 closed-loop validation episodes replay their poses), evaluation episodes from schema.EVAL_SEED_OFFSET (100000).
@@ -19,9 +20,15 @@ from pathlib import Path
 import numpy as np
 from scipy.stats import binomtest
 
+from lerobot_peract3d.cards import PAPER_TABLE_I
 from lerobot_peract3d.schema import DRAWERS
 
 BIN = Path(sys.executable).parent  # lerobot-train, lerobot-eval of this environment
+# Table I's rows: name -> (the config file that trains it, its reconstruction mode), in the paper's order
+ROW_CONFIGS = {"none": "configs/peract_baseline.json", "full": "configs/full_reconstruction.json",
+               "masked": "configs/masked_reconstruction.json"}
+ROWS = {PAPER_TABLE_I[mode][0]: (config, mode) for mode, config in ROW_CONFIGS.items()}
+ROW_NAMES = {mode: name for name, (_, mode) in ROWS.items()}  # reconstruction mode -> row name
 REPO_ID = "local/open_drawer"
 TRAIN_SEED = 0
 DEMO_AUGMENTATION_EVERY = 10  # PerAct's demo augmentation: every 10th frame besides the keyframes
@@ -47,6 +54,18 @@ def record_demos(root: Path, repo_id: str, seed: int, episodes: int, drawer: str
         subprocess.run(cmd, check=True)
     else:
         run(cmd, log)
+
+
+def train_command(config: str | Path, data: Path, output_dir: Path, steps: int, *, repo_id: str = REPO_ID,
+                  save_freq: int | None = None, seed: int | None = None, policy_args=(), extra=()) -> list[str]:
+    """The stock `lerobot-train` of a config on a dataset: `steps` steps, a checkpoint every `save_freq` (default:
+    at the end), `policy_args` ("KEY=VALUE") as `--policy.KEY=VALUE`, `extra` flags as they are."""
+    cmd = [str(BIN / "lerobot-train"), f"--config_path={config}", f"--dataset.root={data}",
+           f"--dataset.repo_id={repo_id}", f"--steps={steps}", f"--save_freq={save_freq or steps}",
+           f"--output_dir={output_dir}"]
+    if seed is not None:
+        cmd.append(f"--seed={seed}")
+    return cmd + list(extra) + [f"--policy.{a}" for a in policy_args]
 
 
 def wilson(successes: int, n: int) -> tuple[float, float]:
@@ -100,7 +119,7 @@ def per_drawer(successes: dict[str, list[bool]], first_seed: int) -> dict[str, d
     """Successes per target drawer, pooled over the conditions; episode i of a condition has seed
     first_seed + i, and that seed draws its drawer. Table I's failures gather on one drawer, which a condition's
     own 25 episodes (4 to 12 of each drawer on the eval seeds) show too faintly."""
-    from lerobot_peract3d.sim.world import draw_episode
+    from lerobot_peract3d.sim.drawer.world import draw_episode
 
     pooled: dict[str, list[bool]] = {}
     for condition, ok in successes.items():
@@ -162,7 +181,7 @@ def check_demo_drawers(data: Path, drawer: str) -> None:
     """The recorded demos' drawers must be the ones `--drawer` gives their seeds: a dataset recorded another way
     would train every row on other demos than the command says."""
     from conversion.reader import recorded_drawers
-    from lerobot_peract3d.sim.world import draw_episode
+    from lerobot_peract3d.sim.drawer.world import draw_episode
 
     other = {s: d for s, d in recorded_drawers(data).items() if d != draw_episode(s, drawer=drawer).drawer}
     if other:

@@ -18,8 +18,9 @@ from tqdm import tqdm
 
 from lerobot_peract3d.schema import CONDITIONS, DRAWERS
 from lerobot_peract3d.sim.demo import record_demo
+from lerobot_peract3d.sim.drawer.expert import plan
 from lerobot_peract3d.sim.keyframe_env import execute_keyframe
-from lerobot_peract3d.sim.world import CabinetWorld, draw_episode
+from lerobot_peract3d.sim.drawer.world import CabinetWorld, draw_episode
 
 
 def replay(world: CabinetWorld, demo) -> bool:
@@ -57,7 +58,7 @@ def main() -> None:
     results: dict[tuple[str, str], list[tuple[bool, bool]]] = {}
     for cond, drawer, seed in tqdm(jobs, desc="expert episodes"):
         t = time.perf_counter()
-        demo = record_demo(world, draw_episode(seed, cond, drawer), render=False)
+        demo = record_demo(world, draw_episode(seed, cond, drawer), plan)
         episode_s.append(time.perf_counter() - t)
         keyframe_counts.append(len(demo.keyframes))
         ok_replay = replay(world, demo) if demo.success else False

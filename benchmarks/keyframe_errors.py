@@ -67,9 +67,10 @@ def run_episode(env, policy, pre, post, seed: int, env_pre, closed_fingers_at: f
     from lerobot.envs.utils import preprocess_observation
 
     from lerobot_peract3d.sim.demo import record_demo
+    from lerobot_peract3d.sim.drawer.expert import plan
 
     obs, info = env.reset(seed=seed)
-    demo = record_demo(env.world, env.world.episode, render=False)
+    demo = record_demo(env.world, env.world.episode, plan)
     expert = demo.keyframe_actions()  # (K, 9)
     obs, info = env.reset(seed=seed)
     steps, success = [], False
@@ -107,8 +108,8 @@ def main(argv=None) -> int:
     from lerobot.policies.factory import make_pre_post_processors
 
     from lerobot_peract3d.modeling_peract3d import PerAct3DPolicy
-    from lerobot_peract3d.sim.env_config import RobosuiteDrawerEnv
-    from lerobot_peract3d.sim.keyframe_env import DrawerKeyframeEnv
+    from lerobot_peract3d.sim.drawer.env_config import RobosuiteDrawerEnv
+    from lerobot_peract3d.sim.drawer.env import DrawerKeyframeEnv
 
     policy = PerAct3DPolicy.from_pretrained(args.checkpoint)
     policy.eval()

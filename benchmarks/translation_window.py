@@ -37,7 +37,7 @@ AXES = ("drawer axis", "bar", "vertical")
 def cabinet_axes(seed: int) -> np.ndarray:
     """(3, 3) rows: the drawer's out axis (the cabinet body's x), the handle bar's axis and up, for an episode seed
     (the pose depends on the seed alone)."""
-    from lerobot_peract3d.sim.world import draw_episode
+    from lerobot_peract3d.sim.drawer.world import draw_episode
 
     yaw = draw_episode(seed).body_yaw()
     out, up = np.array([np.cos(yaw), np.sin(yaw), 0.0]), np.array([0.0, 0.0, 1.0])

@@ -172,20 +172,27 @@ def frame_selection(root: Path) -> tuple[str, int | None]:
     return meta.get("frames", "all"), meta.get("every")
 
 
-def recorded_drawers(root: Path) -> dict[int, str]:
-    """Seed -> target drawer of the episodes already in a dataset (read from its parquet data, no LeRobot needed)."""
+def episode_labels(root: Path, keys: list[str]) -> list[dict[str, int]]:
+    """The distinct values of per-frame integer labels (e.g. schema.EPISODE_LABEL_KEYS) over a dataset's frames,
+    read from its parquet data (no LeRobot needed), in order of first appearance."""
     import pyarrow.parquet as pq
 
-    drawers: dict[int, str] = {}
-    for f in sorted((root / "data").glob("chunk-*/file-*.parquet")):
-        table = pq.read_table(f, columns=[schema.EPISODE_SEED_KEY, schema.EPISODE_DRAWER_KEY]).to_pydict()
-        for seed, drawer in zip(table[schema.EPISODE_SEED_KEY], table[schema.EPISODE_DRAWER_KEY]):
-            drawers[int(np.asarray(seed).reshape(-1)[0])] = schema.DRAWERS[int(np.asarray(drawer).reshape(-1)[0])]
-    return dict(sorted(drawers.items()))
+    seen: dict[tuple, None] = {}
+    for f in sorted((Path(root) / "data").glob("chunk-*/file-*.parquet")):
+        table = pq.read_table(f, columns=keys).to_pydict()
+        for values in zip(*(table[k] for k in keys)):
+            seen.setdefault(tuple(int(np.asarray(v).reshape(-1)[0]) for v in values), None)
+    return [dict(zip(keys, values)) for values in seen]
+
+
+def recorded_drawers(root: Path) -> dict[int, str]:
+    """Seed -> target drawer of the drawer world's episodes already in a dataset."""
+    rows = episode_labels(root, [schema.EPISODE_SEED_KEY, schema.EPISODE_DRAWER_KEY])
+    return dict(sorted((r[schema.EPISODE_SEED_KEY], schema.DRAWERS[r[schema.EPISODE_DRAWER_KEY]]) for r in rows))
 
 
 def recorded_seeds(root: Path) -> list[int]:
-    """Seeds of the episodes already in a dataset, in order."""
+    """Seeds of the drawer world's episodes already in a dataset, in order."""
     return list(recorded_drawers(root))
 
 
@@ -194,7 +201,7 @@ def open_dataset(repo_id: str, root: str | Path | None = None, **kwargs):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     if root is not None:
-        from conversion.staging import recover_if_idle
+        from conversion.write_path import recover_if_idle
 
         for line in recover_if_idle(Path(root), repo_id):  # a recorder killed mid-commit, or with staged episodes
             print(f"recovered {root}: {line}", file=sys.stderr)

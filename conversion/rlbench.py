@@ -22,21 +22,19 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from conversion.reader import (
-    SCHEMA_VERSION, SchemaError, check_schema, dataset_cameras, dataset_metadata, dataset_problems,
-    write_dataset_metadata,
-)
-from conversion.record import FRAME_MODES, KEYFRAME_MODES, add_push_args, push, sigint_deferred
+from conversion.reader import dataset_cameras, episode_labels
 from conversion.rlbench_format import (
     CAMERAS, FPS, PERACT_CAMERAS, PERACT_SCENE_BOUNDS, RLBenchEpisode, RLBenchFormatError, find_episodes,
     load_episode,
 )
-from conversion.staging import (
-    LockedError, TargetError, commit_staged, recover, resolve_target, root_lock, scratch_datasets_cache, stage_episode,
+from conversion.write_path import (
+    FRAME_MODES, DatasetSpec, DatasetWriter, KeptFrames, TargetError, add_push_args, camera_columns,
+    dataset_metadata_for, episode_rows, push, resolve_target,
 )
 from lerobot_peract3d import schema
 from lerobot_peract3d.action_codec import normalize_quaternion
-from lerobot_peract3d.keyframes import find_keyframes, next_keyframe_index, peract_time, replay_frames
+from lerobot_peract3d.keyframes import find_keyframes, peract_time
+from lerobot_peract3d.schema import check_scene_bounds
 
 IMPORT_FRAME_MODES = FRAME_MODES[:2]  # all | keyframes ("en route" needs the recorder's arrival test)
 
@@ -70,8 +68,6 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def check_args(args: argparse.Namespace) -> None:
-    from lerobot_peract3d.configuration_peract3d import check_scene_bounds
-
     unknown = [c for c in args.cameras if c not in CAMERAS]
     if unknown or len(set(args.cameras)) != len(args.cameras):
         raise RLBenchImportError(f"--cameras {args.cameras}: each must be one of {CAMERAS}, once")
@@ -86,39 +82,8 @@ def check_args(args: argparse.Namespace) -> None:
 
 def _imported_episodes(root: Path) -> set[tuple[int, int]]:
     """(variation, episode number) of the episodes already in `root`."""
-    import pyarrow.parquet as pq
-
-    done = set()
-    for f in sorted((root / "data").glob("chunk-*/file-*.parquet")):
-        t = pq.read_table(f, columns=[schema.EPISODE_VARIATION_KEY, schema.EPISODE_SOURCE_INDEX_KEY]).to_pydict()
-        for var, idx in zip(t[schema.EPISODE_VARIATION_KEY], t[schema.EPISODE_SOURCE_INDEX_KEY]):
-            done.add((int(np.asarray(var).reshape(-1)[0]), int(np.asarray(idx).reshape(-1)[0])))
-    return done
-
-
-def _check_resumable(args: argparse.Namespace) -> None:
-    root: Path = args.root
-    try:
-        check_schema(root)
-    except SchemaError as e:
-        raise RLBenchImportError(f"--resume: {e}") from e
-    meta = dataset_metadata(root)
-    if meta.get("source") != schema.SOURCE_RLBENCH or meta.get("version") != SCHEMA_VERSION:
-        raise RLBenchImportError(f"--resume: {root} is a {meta.get('source')!r} dataset of schema v{meta.get('version')}, "
-                           f"not an RLBench import of v{SCHEMA_VERSION}; import into a new --root")
-    problems = dataset_problems(root)
-    if problems:
-        raise RLBenchImportError(f"--resume: {root} is inconsistent, so nothing was written:\n  - " + "\n  - ".join(problems))
-    kept = (meta.get("frames"), meta.get("every"))
-    if kept != (args.frames, args.every if args.frames in KEYFRAME_MODES else None):
-        raise RLBenchImportError(f"--resume: {root} keeps frames {kept}; pass --frames {kept[0]}"
-                           + (f" --every {kept[1]}" if kept[1] else ""))
-    if list(dataset_cameras(root)) != list(args.cameras):
-        raise RLBenchImportError(f"--resume: {root} holds cameras {list(dataset_cameras(root))}; pass --cameras "
-                           + " ".join(dataset_cameras(root)))
-    if [float(x) for x in meta.get("workspace_bounds", [])] != [float(x) for x in args.scene_bounds]:
-        raise RLBenchImportError(f"--resume: {root} records scene bounds {meta.get('workspace_bounds')}; pass "
-                           f"--scene-bounds with them")
+    keys = [schema.EPISODE_VARIATION_KEY, schema.EPISODE_SOURCE_INDEX_KEY]
+    return {(r[keys[0]], r[keys[1]]) for r in episode_labels(root, keys)}
 
 
 def keyframes_of(ep: RLBenchEpisode) -> list[int]:
@@ -147,40 +112,31 @@ def keyframe_actions(ep: RLBenchEpisode, keyframes: list[int]) -> dict[int, np.n
     return out
 
 
-def episode_rows(ep: RLBenchEpisode, frames: str, every: int, on_frame=None) -> list[dict]:
+def frame_rows(ep: RLBenchEpisode, keyframes: list[int], kept: KeptFrames, on_frame=None) -> list[dict]:
     """The dataset rows of one episode's kept frames, numpy in the schema's dtypes and shapes."""
-    keyframes = keyframes_of(ep)
-    keep = list(range(ep.num_frames)) if frames == "all" else replay_frames(ep.num_frames, keyframes, every)
-    row_of = {t: i for i, t in enumerate(keep)}
     states, actions = episode_states(ep, keyframes), keyframe_actions(ep, keyframes)
-    nxt = next_keyframe_index(ep.num_frames, keyframes)
-    kf = set(keyframes)
-    rows = []
-    for t in keep:
-        row = {schema.STATE_KEY: states[t], schema.ACTION_KEY: actions[int(nxt[t])],
-               schema.IS_KEYFRAME_KEY: np.array([int(t in kf)], np.int64),
-               schema.NEXT_KEYFRAME_KEY: np.array([row_of[int(nxt[t])]], np.int64),
-               schema.EPISODE_SOURCE_INDEX_KEY: np.array([ep.source.index], np.int64),
-               schema.EPISODE_VARIATION_KEY: np.array([ep.variation], np.int64),
-               "task": ep.descriptions[0]}
+    next_frame = dict(zip(kept.frames, kept.next_frame))
+
+    def columns(t: int) -> dict:
+        row = {schema.STATE_KEY: states[t], schema.ACTION_KEY: actions[next_frame[t]]}
         for cam in ep.cameras:
             k, cam_to_world = ep.calibration(cam, t)
-            row[schema.rgb_key(cam)] = ep.rgb(cam, t)
-            row[schema.depth_key(cam)] = ep.depth(cam, t)
-            row[schema.intrinsics_key(cam)] = k.reshape(9).astype(np.float32)
-            row[schema.extrinsics_key(cam)] = cam_to_world.reshape(16).astype(np.float32)
-        rows.append(row)
-        if on_frame is not None:
-            on_frame()
-    return rows
+            row.update(camera_columns(cam, ep.rgb(cam, t), ep.depth(cam, t), k, cam_to_world))
+        return row
+
+    labels = {schema.EPISODE_SOURCE_INDEX_KEY: ep.source.index, schema.EPISODE_VARIATION_KEY: ep.variation}
+    return episode_rows(kept, ep.descriptions[0], columns, labels, on_frame)
 
 
-def dataset_metadata_for(args: argparse.Namespace) -> dict:
-    return {"source": schema.SOURCE_RLBENCH, "frames": args.frames,
-            "every": args.every if args.frames in KEYFRAME_MODES else None,
-            "workspace_bounds": [float(x) for x in args.scene_bounds], "cameras": list(args.cameras),
-            "rgb_video": False, "depth_unit": "m", "fps": FPS, "src": str(args.src),
-            "extrinsics": schema.EXTRINSICS_CONVENTION, "intrinsics": schema.INTRINSICS_CONVENTION}
+def dataset_spec(args: argparse.Namespace, cameras: dict[str, tuple[int, int]]) -> DatasetSpec:
+    every = args.every if args.frames == "keyframes" else None
+    return DatasetSpec(
+        repo_id=args.repo_id, root=args.root, fps=FPS, robot_type="panda", use_videos=False,
+        features=schema.dataset_features(False, args.frames, every, cameras=cameras, scene_bounds=args.scene_bounds,
+                                         source=schema.SOURCE_RLBENCH),
+        metadata=dataset_metadata_for(schema.SOURCE_RLBENCH, args.frames, every, args.cameras, args.scene_bounds,
+                                      False, fps=FPS, src=str(args.src)),
+        resume_must_match={"cameras": "--cameras", "workspace_bounds": "--scene-bounds"})
 
 
 def import_episodes(args: argparse.Namespace) -> dict:
@@ -190,74 +146,56 @@ def import_episodes(args: argparse.Namespace) -> dict:
         unknown = sorted(set(args.episodes) - {s.index for s in sources})
         if unknown:
             raise RLBenchImportError(f"--episodes {unknown}: no such episode under {args.src} "
-                               f"(have {sorted({s.index for s in sources})})")
+                                     f"(have {sorted({s.index for s in sources})})")
         sources = [s for s in sources if s.index in set(args.episodes)]
-    try:
-        with root_lock(args.root), scratch_datasets_cache():
-            for line in recover(args.root, args.repo_id):
-                print(f"recovered {args.root}: {line}", file=sys.stderr)
-            done = set()
-            if args.resume:
-                _check_resumable(args)
-                done = _imported_episodes(args.root)
-            return _import(args, sources, done)
-    except LockedError as e:
-        raise RLBenchImportError(str(e)) from None
-
-
-def _import(args: argparse.Namespace, sources, done: set[tuple[int, int]]) -> dict:
     start = time.perf_counter()
     episodes = [load_episode(s, args.cameras) for s in sources]  # every episode checked before any is written
-    todo = [ep for ep in episodes if (ep.variation, ep.source.index) not in done]
-    sizes = {cam: {ep.image_sizes[cam] for ep in todo} for cam in args.cameras}
+    check_seconds = time.perf_counter() - start
+    cameras = _camera_sizes(episodes, args.cameras)
+    with DatasetWriter(dataset_spec(args, cameras), resume=args.resume) as writer:
+        done = _imported_episodes(args.root) if args.resume else set()
+        todo = [ep for ep in episodes if (ep.variation, ep.source.index) not in done]
+        if args.resume and todo:
+            held = dataset_cameras(args.root)
+            other = {cam: size for cam, size in cameras.items() if held.get(cam) != size}
+            if other:
+                raise RLBenchImportError(f"--resume: {args.root} holds images of {held}, the new episodes {other}")
+        read_seconds = _write(args, todo, writer)
+    total = time.perf_counter() - start
+    seconds = {"check": check_seconds, "read": read_seconds, **writer.seconds}
+    skipped = len(episodes) - len(todo)
+    print(f"imported {len(todo)} episodes ({skipped} already in the dataset), {writer.frames} frames, {total:.1f} s, "
+          f"{writer.frames / max(total, 1e-9):.1f} frames/s -> {args.root}\n  where the time went: "
+          + ", ".join(f"{k} {v:.1f} s" for k, v in seconds.items())
+          + " (check: pickles and PNG headers; read: PNG decoding; write: LeRobot's writer; merge: its packing)")
+    return {"episodes": len(todo), "skipped": skipped, "frames": writer.frames, "seconds": round(total, 1),
+            "phases_s": {k: round(v, 2) for k, v in seconds.items()}, "root": str(args.root)}
+
+
+def _camera_sizes(episodes: list[RLBenchEpisode], cameras: list[str]) -> dict[str, tuple[int, int]]:
+    """Camera -> its one image size over the episodes (a dataset holds one size per camera)."""
+    sizes = {cam: {ep.image_sizes[cam] for ep in episodes} for cam in cameras}
     mixed = {cam: sorted(s) for cam, s in sizes.items() if len(s) > 1}
     if mixed:
         raise RLBenchImportError(f"the episodes' images differ in size per camera {mixed}: import them into separate datasets")
-    if args.resume and todo:
-        held = dataset_cameras(args.root)
-        for cam, s in sizes.items():
-            if s and s != {held[cam]}:
-                raise RLBenchImportError(f"--resume: {args.root} holds {cam} images of {held[cam]}, the new episodes {s}")
-    n_frames = sum(len(replay_frames(ep.num_frames, keyframes_of(ep), args.every)) if args.frames == "keyframes"
-                   else ep.num_frames for ep in todo)
-    bar = tqdm(total=n_frames, desc="frames", unit="frame")
-    frames = 0
-    seconds = {"check": time.perf_counter() - start, "read": 0.0, "write": 0.0, "merge": 0.0}
+    return {cam: next(iter(s)) for cam, s in sizes.items() if s}
+
+
+def _write(args: argparse.Namespace, todo: list[RLBenchEpisode], writer: DatasetWriter) -> float:
+    """Decode and stage every episode to import; returns the seconds spent decoding."""
+    keyframes = [keyframes_of(ep) for ep in todo]
+    kept = [KeptFrames.select(ep.num_frames, kf, args.frames, args.every) for ep, kf in zip(todo, keyframes)]
+    bar = tqdm(total=sum(len(k.frames) for k in kept), desc="frames", unit="frame")
+    read = 0.0
     try:
-        for i, ep in enumerate(todo):
+        for ep, kf, k in zip(todo, keyframes, kept):
             t0 = time.perf_counter()
-            rows = episode_rows(ep, args.frames, args.every, on_frame=lambda: bar.update(1))
-            cams = {cam: ep.image_sizes[cam] for cam in args.cameras}
-            t1 = time.perf_counter()
-            seconds["read"] += t1 - t0
-            with sigint_deferred():
-                frames += stage_episode(
-                    args.root, args.repo_id, i, rows,
-                    features=schema.dataset_features(False, args.frames, args.every, cameras=cams,
-                                                     scene_bounds=args.scene_bounds, source=schema.SOURCE_RLBENCH),
-                    fps=FPS, robot_type="panda", use_videos=False,
-                    write_metadata=lambda work: write_dataset_metadata(work, dataset_metadata_for(args)))
-            seconds["write"] += time.perf_counter() - t1
-    except BaseException:
+            rows = frame_rows(ep, kf, k, on_frame=lambda: bar.update(1))
+            read += time.perf_counter() - t0
+            writer.write(rows)
+    finally:
         bar.close()
-        with sigint_deferred():
-            commit_staged(args.root, args.repo_id)
-        raise
-    bar.close()
-    t0 = time.perf_counter()
-    with sigint_deferred():
-        commit_staged(args.root, args.repo_id)
-    seconds["merge"] = time.perf_counter() - t0
-    total = time.perf_counter() - start
-    skipped = len(episodes) - len(todo)
-    print(f"imported {len(todo)} episodes ({skipped} already in the dataset), {frames} frames, {total:.1f} s, "
-          f"{frames / max(total, 1e-9):.1f} frames/s -> {args.root}\n  where the time went: "
-          + ", ".join(f"{k} {v:.1f} s" for k, v in seconds.items())
-          + " (check: pickles and PNG headers; read: PNG decoding; write: LeRobot's writer; merge: its packing)")
-    if args.push_to_hub:
-        push(args.repo_id, args.root, private=args.private)
-    return {"episodes": len(todo), "skipped": skipped, "frames": frames, "seconds": round(total, 1),
-            "phases_s": {k: round(v, 2) for k, v in seconds.items()}, "root": str(args.root)}
+    return read
 
 
 def main(argv=None) -> int:
@@ -270,6 +208,8 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("\ninterrupted: the finished episodes are saved; continue with --resume", file=sys.stderr)
         return 130
+    if args.push_to_hub:
+        push(args.repo_id, args.root, private=args.private)
     return 0
 
 

@@ -1,6 +1,12 @@
-"""The recorder's write path: episodes are staged beside the dataset and committed into it by rename.
+"""The one write path of every dataset source (the recorder's worlds, the RLBench importer): which frames an
+episode stores and their rows, the dataset's metadata, and the kill-safe staging, locking, recovery and resume.
 
-Layout beside `root`: `.<name>.staging/` holds `tmp-N` (an episode being written), `episode-N` (a finished
+    with DatasetWriter(spec, resume=args.resume) as writer:   # lock, recover, check --resume
+        for episode in ...:
+            writer.write(episode_rows(...))                   # staged whole, SIGINT held meanwhile
+    # committed into root on leaving, whatever ended the loop
+
+Episodes are staged beside the dataset and committed into it by rename. Layout beside `root`: `.<name>.staging/` holds `tmp-N` (an episode being written), `episode-N` (a finished
 episode, a one-episode LeRobot dataset), `merged` (root plus the staged episodes, packed by LeRobot's own
 aggregate_datasets), `commit.json` (the journal: which episodes `merged` holds) and `previous` (the old root
 during the swap). `.<name>.lock` is the writers' lock. At every instant `root` is a complete, committed dataset
@@ -15,10 +21,17 @@ import json
 import os
 import shutil
 import signal
+import sys
+import time
+from collections.abc import Callable
 from contextlib import contextmanager
+from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from lerobot_peract3d import schema
+from lerobot_peract3d.keyframes import next_keyframe_index, replay_frames
 
 KILL_AT_ENV = "PERACT3D_RECORD_KILL_AT"  # fault injection for the write-path tests (see fault_point)
 COMMIT_JOURNAL = "commit.json"
@@ -235,3 +248,223 @@ def recover(root: Path, repo_id: str) -> list[str]:
         done.append(f"committed {n} finished episode(s) that were staged")
     _remove_if_empty(stage)
     return done
+
+
+# ---------------------------------------------------------------- which frames an episode stores, and their rows
+FRAME_MODES = ("all", "keyframes", "keyframes-en-route")
+KEYFRAME_MODES = FRAME_MODES[1:]  # the modes that keep every --every-th frame
+
+
+@dataclass(frozen=True)
+class KeptFrames:
+    """The frames of one episode that are stored, in order, with what their rows say about keyframes.
+
+    `next_row` counts stored rows within the episode, so it stays a valid index when frames are left out."""
+
+    frames: list[int]  # source frame indices
+    next_frame: list[int]  # each one's next keyframe (PerAct: the first keyframe strictly after it)
+    next_row: list[int]  # that keyframe's row among the stored ones
+    is_keyframe: list[bool]
+
+    @classmethod
+    def select(cls, num_frames: int, keyframes: list[int], mode: str, every: int,
+               arrived: np.ndarray | None = None) -> "KeptFrames":
+        """all: every frame; keyframes: PerAct's replay (keyframes.replay_frames); keyframes-en-route: that replay
+        without the frames that already hold their next keyframe's pose and gripper (`arrived`, (T,) bool)."""
+        if mode not in FRAME_MODES:
+            raise ValueError(f"frames mode {mode!r} is unknown; expected one of {FRAME_MODES}")
+        keep = list(range(num_frames)) if mode == "all" else replay_frames(num_frames, keyframes, every)
+        if mode == "keyframes-en-route":
+            if arrived is None:
+                raise ValueError("frames mode 'keyframes-en-route' needs the frames that have arrived")
+            keep = [t for t in keep if not arrived[t]]
+        nxt = next_keyframe_index(num_frames, keyframes)
+        row_of = {t: i for i, t in enumerate(keep)}
+        kf = set(keyframes)
+        return cls(frames=keep, next_frame=[int(nxt[t]) for t in keep],
+                   next_row=[row_of[int(nxt[t])] for t in keep], is_keyframe=[t in kf for t in keep])
+
+
+def camera_columns(cam: str, rgb: np.ndarray, depth: np.ndarray, intrinsics: np.ndarray, extrinsics: np.ndarray
+                   ) -> dict[str, np.ndarray]:
+    """One camera's columns of a row: RGB (H, W, 3) uint8, depth (H, W, 1) float32 metres, K and camera-to-world
+    flattened (schema.camera_features)."""
+    return {schema.rgb_key(cam): rgb, schema.depth_key(cam): depth,
+            schema.intrinsics_key(cam): np.asarray(intrinsics, np.float32).reshape(9),
+            schema.extrinsics_key(cam): np.asarray(extrinsics, np.float32).reshape(16)}
+
+
+def episode_rows(kept: KeptFrames, task: str, frame_columns: Callable[[int], dict], labels: dict[str, int],
+                 on_row: Callable[[], None] | None = None) -> list[dict]:
+    """The dataset rows of one episode's kept frames: `frame_columns(t)` gives frame t's state, action, cameras and
+    any other per-frame columns; the keyframe bookkeeping, the episode's labels and the task are added here."""
+    rows = []
+    for t, next_row, is_kf in zip(kept.frames, kept.next_row, kept.is_keyframe):
+        row = {**frame_columns(t), schema.IS_KEYFRAME_KEY: np.array([int(is_kf)], np.int64),
+               schema.NEXT_KEYFRAME_KEY: np.array([next_row], np.int64), "task": task}
+        for key, value in labels.items():
+            row[key] = np.array([value], np.int64)
+        rows.append(row)
+        if on_row is not None:
+            on_row()
+    return rows
+
+
+# ---------------------------------------------------------------- the dataset a writer fills
+@dataclass
+class DatasetSpec:
+    """What every episode of one dataset shares: LeRobot's features and settings, and our metadata
+    (meta/peract3d.json: source, frame selection, cameras, bounds, ...)."""
+
+    repo_id: str
+    root: Path
+    features: dict
+    fps: int
+    robot_type: str
+    use_videos: bool
+    metadata: dict = field(default_factory=dict)
+    # metadata fields a --resume must find equal in the dataset, each with the flag that sets it
+    resume_must_match: dict[str, str] = field(default_factory=dict)
+
+
+def dataset_metadata_for(source: str, frames: str, every: int | None, cameras, scene_bounds, rgb_video: bool,
+                         **extra) -> dict:
+    """meta/peract3d.json's facts, as every source writes them."""
+    return {"source": source, "frames": frames, "every": every if frames in KEYFRAME_MODES else None,
+            "workspace_bounds": [float(x) for x in scene_bounds], "cameras": list(cameras), "rgb_video": rgb_video,
+            "depth_unit": "m", "extrinsics": schema.EXTRINSICS_CONVENTION, "intrinsics": schema.INTRINSICS_CONVENTION,
+            **extra}
+
+
+class ResumeError(TargetError):
+    """--resume into a dataset that cannot take the new episodes; the message says why and what to pass."""
+
+
+def check_resumable(spec: DatasetSpec) -> None:
+    """--resume's checks, after recovery: the dataset is of this schema and version, its files agree, and it was
+    written with the same source, frames, cameras and bounds as the new episodes (else: the flags to pass)."""
+    from conversion.reader import SchemaError, check_schema, dataset_metadata, dataset_problems
+
+    root = spec.root
+    if not (root / "meta" / "info.json").is_file():
+        raise ResumeError(f"--resume: no LeRobot dataset at {root} (meta/info.json is missing)")
+    try:
+        check_schema(root)
+    except SchemaError as e:
+        raise ResumeError(f"--resume: {e}") from e
+    held = dataset_metadata(root)
+    if held.get("source") != spec.metadata["source"] or held.get("version") != schema.SCHEMA_VERSION:
+        raise ResumeError(f"--resume: {root} is a {held.get('source')!r} dataset of schema v{held.get('version')}, "
+                          f"not {spec.metadata['source']!r} v{schema.SCHEMA_VERSION}: write into a new --root")
+    problems = dataset_problems(root)
+    if problems:
+        raise ResumeError(
+            f"--resume: {root} is inconsistent, so nothing was written:\n  - " + "\n  - ".join(problems)
+            + "\nIts files disagree after an interrupted write or a deleted file. Write into a new --root, or "
+            "restore the listed files; LeRobot's tools cannot open it either until then.")
+    held_frames = (held.get("frames", "all"), held.get("every"))
+    if held_frames != (spec.metadata["frames"], spec.metadata["every"]):
+        raise ResumeError(f"--resume: {root} keeps frames {held_frames}; pass --frames {held_frames[0]}"
+                          + (f" --every {held_frames[1]}" if held_frames[1] else ""))
+    for key, flag in spec.resume_must_match.items():
+        if _as_plain(held.get(key)) != _as_plain(spec.metadata.get(key)):
+            raise ResumeError(f"--resume: {root} holds {key} {held.get(key)}; pass {flag} with them")
+
+
+def _as_plain(value):
+    return [float(x) if isinstance(x, (int, float)) else x for x in value] if isinstance(value, list) else value
+
+
+@contextmanager
+def sigint_deferred():
+    """Hold SIGINT while an episode is written, then deliver it."""
+    pending = []
+    previous = signal.getsignal(signal.SIGINT)
+    if previous is signal.SIG_IGN:  # started with SIGINT ignored (e.g. `cmd &` in a script): keep it so
+        yield
+        return
+    signal.signal(signal.SIGINT, lambda *_: pending.append(True))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        if pending:
+            raise KeyboardInterrupt
+
+
+class DatasetWriter:
+    """Writes episodes into `spec.root` by the kill-safe path above, for the whole run of one source: holds the
+    root's lock, recovers an interrupted run, checks --resume, stages each episode whole and commits them all on
+    leaving (SIGINT included: the finished episodes are committed, then it propagates)."""
+
+    def __init__(self, spec: DatasetSpec, resume: bool):
+        self.spec, self.resume = spec, resume
+        self.episodes = self.frames = 0
+        self.seconds = {"write": 0.0, "merge": 0.0}
+        self._stack = None
+
+    def __enter__(self) -> "DatasetWriter":
+        from contextlib import ExitStack
+
+        stack = ExitStack()
+        try:
+            stack.enter_context(root_lock(self.spec.root))
+        except LockedError as e:  # raised only when taking the lock, before anything is touched
+            raise TargetError(str(e)) from None
+        try:
+            stack.enter_context(scratch_datasets_cache())
+            for line in recover(self.spec.root, self.spec.repo_id):
+                print(f"recovered {self.spec.root}: {line}", file=sys.stderr)
+            if self.resume:
+                check_resumable(self.spec)
+        except BaseException:
+            stack.close()
+            raise
+        self._stack = stack
+        return self
+
+    def write(self, rows: list[dict]) -> int:
+        """Stage one episode's rows (SIGINT held until it is staged); returns the rows stored."""
+        start = time.perf_counter()
+        spec = self.spec
+        with sigint_deferred():
+            n = stage_episode(spec.root, spec.repo_id, self.episodes, rows, features=spec.features, fps=spec.fps,
+                              robot_type=spec.robot_type, use_videos=spec.use_videos,
+                              write_metadata=lambda work: _write_metadata(work, spec.metadata))
+            self.episodes += 1
+            self.frames += n
+        self.seconds["write"] += time.perf_counter() - start
+        return n
+
+    def __exit__(self, *exc) -> None:
+        start = time.perf_counter()
+        try:
+            with sigint_deferred():
+                commit_staged(self.spec.root, self.spec.repo_id)
+        finally:
+            self.seconds["merge"] = time.perf_counter() - start
+            self._stack.close()
+
+
+def _write_metadata(root: Path, meta: dict) -> None:
+    from conversion.reader import write_dataset_metadata
+
+    write_dataset_metadata(root, meta)
+
+
+def add_push_args(ap) -> None:
+    """--push-to-hub and --private, as every writer's CLI takes them (see `push`)."""
+    ap.add_argument("--push-to-hub", action="store_true", help="push with LeRobot's push_to_hub when done")
+    ap.add_argument("--private", action="store_true", help="with --push-to-hub: make the Hub repo private")
+
+
+def push(repo_id: str, root: Path, private: bool = False) -> None:
+    """Push with LeRobot's own push_to_hub (needs network and a token), with our tags, schema and citation on
+    its dataset card, as the dataset's own metadata describes it (recorded or imported)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from conversion.reader import dataset_cameras, dataset_metadata
+    from lerobot_peract3d.cards import dataset_card_kwargs
+
+    meta = {**dataset_metadata(root), "image_sizes": dataset_cameras(root)}
+    LeRobotDataset(repo_id, root=root).push_to_hub(private=private, **dataset_card_kwargs(meta))

@@ -11,7 +11,7 @@ import pytest  # noqa: E402
 
 @pytest.fixture(scope="session")
 def world():
-    from lerobot_peract3d.sim.world import CabinetWorld, draw_episode
+    from lerobot_peract3d.sim.drawer.world import CabinetWorld, draw_episode
 
     w = CabinetWorld(draw_episode(0))
     yield w

@@ -93,8 +93,8 @@ def test_train_with_in_training_eval_then_lerobot_eval(recorded_dataset, tmp_pat
 
 @pytest.mark.slow
 def test_seed_offset_replays_training_episodes_and_eval_seeds_are_apart():
-    from lerobot_peract3d.sim.keyframe_env import DrawerKeyframeEnv
-    from lerobot_peract3d.sim.world import draw_episode
+    from lerobot_peract3d.sim.drawer.env import DrawerKeyframeEnv
+    from lerobot_peract3d.sim.drawer.world import draw_episode
 
     env = DrawerKeyframeEnv(seed_offset=0)
     _, info = env.reset(seed=RECORDED_SEEDS[1])
@@ -108,7 +108,7 @@ def test_seed_offset_replays_training_episodes_and_eval_seeds_are_apart():
 
 def test_per_drawer_pools_conditions_by_the_drawer_each_seed_draws():
     from benchmarks.common import per_drawer
-    from lerobot_peract3d.sim.world import draw_episode
+    from lerobot_peract3d.sim.drawer.world import draw_episode
 
     first = 101000
     ok = {"open_drawer": [True, False, True, True], "small_body": [False, False, True, True]}
@@ -171,7 +171,7 @@ def test_table1_reuses_a_training_only_if_it_ran_with_its_recipe(tmp_path, capsy
 
 
 def test_env_config_rejects_unknown_condition():
-    from lerobot_peract3d.sim.env_config import RobosuiteDrawerEnv
+    from lerobot_peract3d.sim.drawer.env_config import RobosuiteDrawerEnv
 
     with pytest.raises(ValueError, match="--env.task='blue'"):
         RobosuiteDrawerEnv(task="blue")

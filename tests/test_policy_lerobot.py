@@ -81,7 +81,7 @@ def test_train_step_and_select_action(dataset):
     assert chunk.shape == (1, 1, schema.ACTION_DIM)
 
     # the eval env's layout, depth (B, H, W, 1): refused as it is, read after the env's own processor
-    from lerobot_peract3d.sim.env_config import RobosuiteDrawerEnv
+    from lerobot_peract3d.sim.drawer.env_config import RobosuiteDrawerEnv
 
     env_obs = dict(pre(obs))
     for cam in schema.CAMERAS:

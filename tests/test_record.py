@@ -15,7 +15,7 @@ import torch
 
 from conversion import record
 from conversion.reader import open_dataset
-from conversion.staging import staging_dir
+from conversion.write_path import staging_dir
 from lerobot_peract3d import schema
 from lerobot_peract3d.geometry import depth_to_world_points, valid_depth_mask
 
@@ -42,7 +42,7 @@ def _points(depth_hw1, K, T):
 def test_read_back_matches_live_simulation(recorded, world):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from lerobot_peract3d.sim.world import draw_episode
+    from lerobot_peract3d.sim.drawer.world import draw_episode
 
     ds = LeRobotDataset(REPO, root=recorded, depth_output_unit="m")
     assert ds.meta.total_episodes == len(RECORDED_SEEDS) and ds.num_frames > 200
@@ -361,12 +361,13 @@ def test_en_route_frames_leave_out_only_the_arrived_replay_frames(world):
 
     from lerobot_peract3d.keyframes import MERGE_POS_M, MERGE_ROT_RAD
     from lerobot_peract3d.sim.demo import record_demo
-    from lerobot_peract3d.sim.world import draw_episode
+    from lerobot_peract3d.sim.drawer.expert import plan
+    from lerobot_peract3d.sim.drawer.world import draw_episode
 
-    demo = record_demo(world, draw_episode(RECORDED_SEEDS[1], "open_drawer", "random"), render=False)
+    demo = record_demo(world, draw_episode(RECORDED_SEEDS[1], "open_drawer", "random"), plan)
     assert demo.success and demo.episode.drawer == "top"
-    replay = record.kept_frames(demo, "keyframes", 10)
-    en_route = record.kept_frames(demo, "keyframes-en-route", 10)
+    replay = record.kept_frames(demo, "keyframes", 10).frames
+    en_route = record.kept_frames(demo, "keyframes-en-route", 10).frames
     arrived = demo.arrived_frames()
     assert en_route == [t for t in replay if not arrived[t]] and len(en_route) < len(replay)
     assert {0, *demo.keyframes} <= set(en_route)

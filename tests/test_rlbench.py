@@ -234,7 +234,7 @@ def test_bad_input_names_episode_frame_and_file_and_writes_nothing(episodes, tmp
     assert run_import(episodes, root) == 2
     err = capsys.readouterr().err
     assert re.search(message, err), err
-    from conversion.staging import staging_dir
+    from conversion.write_path import staging_dir
 
     assert not root.exists() and not staging_dir(root).exists()
 

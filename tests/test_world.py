@@ -8,12 +8,15 @@ from scipy.spatial import cKDTree
 from lerobot_peract3d import schema
 from lerobot_peract3d.action_codec import ActionCodec
 from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
+from lerobot_peract3d.dataset_contract import resolve_config
 from lerobot_peract3d.geometry import depth_to_world_points, valid_depth_mask
-from lerobot_peract3d.sim.cabinet import spec_for
+from lerobot_peract3d.sim.drawer.cabinet import spec_for
 from lerobot_peract3d.sim.cameras import InvalidFrameError, validate_frame
 from lerobot_peract3d.sim.demo import record_demo
-from lerobot_peract3d.sim.keyframe_env import DrawerKeyframeEnv, check_action, execute_keyframe
-from lerobot_peract3d.sim.world import SUCCESS_OPENING_M, draw_episode
+from lerobot_peract3d.sim.drawer.expert import plan
+from lerobot_peract3d.sim.drawer.env import DrawerKeyframeEnv
+from lerobot_peract3d.sim.keyframe_env import check_action, execute_keyframe
+from lerobot_peract3d.sim.drawer.world import SUCCESS_OPENING_M, draw_episode
 
 
 def test_unknown_names_are_clear_errors():
@@ -108,7 +111,7 @@ def test_corrupted_frame_is_caught(world, monkeypatch):
                                                     ("square_handles", "middle", 3)])
 @pytest.mark.slow
 def test_expert_opens_and_keyframe_replay_opens(world, condition, drawer, seed):
-    demo = record_demo(world, draw_episode(seed, condition, drawer), render=False)
+    demo = record_demo(world, draw_episode(seed, condition, drawer), plan)
     assert demo.success and world.drawer_opening(drawer) > SUCCESS_OPENING_M
     others = [d for d in schema.DRAWERS if d != drawer]
     assert all(world.drawer_opening(d) < 0.02 for d in others)
@@ -121,12 +124,12 @@ def test_expert_opens_and_keyframe_replay_opens(world, condition, drawer, seed):
     # replayed as the policy would act: through the codec (1 cm voxel centres, 5 deg bins of the grasp's
     # canonical mirror), the env reaching the nearer mirror
     cfg = PerAct3DConfig(device="cpu")
-    cfg.fill_defaults()
+    resolve_config(cfg)
     codec = ActionCodec(cfg.scene_bounds, cfg.voxel_size, cfg.rotation_resolution_deg)
     t = codec.encode(torch.from_numpy(demo.keyframe_actions()).float())
     world.reset_episode(demo.episode)
     gripper_open = True
-    for a in codec.decode(t.voxel, t.rotation, t.gripper, t.collision).numpy():
+    for a in codec.action_from_classes(t.voxel, t.rotation, t.gripper, t.collision).numpy():
         gripper_open = execute_keyframe(world, a, gripper_open)
     assert world.drawer_opening(drawer) > SUCCESS_OPENING_M
 
@@ -134,13 +137,13 @@ def test_expert_opens_and_keyframe_replay_opens(world, condition, drawer, seed):
 def test_bad_keyframe_actions():
     good = np.array([0.0, 0.0, 1.0, 0, 0, 0, 1, 1, 0], float)
     with pytest.raises(ValueError, match="non-finite values in \\['y'\\]"):
-        check_action(np.where(np.arange(9) == 1, np.nan, good))
+        check_action(np.where(np.arange(9) == 1, np.nan, good), schema.WORKSPACE_BOUNDS)
     for qw in (0.01, 2.0):  # a zero or a doubled quaternion is a bug upstream, refused as the codec does
         with pytest.raises(ValueError, match="norm"):
-            check_action(np.r_[good[:3], [0, 0, 0, qw], good[7:]])
+            check_action(np.r_[good[:3], [0, 0, 0, qw], good[7:]], schema.WORKSPACE_BOUNDS)
     with pytest.raises(ValueError, match="9 values"):
-        check_action(good[:7])
-    pos, rot, _ = check_action(np.r_[[5.0, -5.0, 0.0], [0, 0, 0, 1.05], good[7:]])  # rounding: normalized
+        check_action(good[:7], schema.WORKSPACE_BOUNDS)
+    pos, rot, _ = check_action(np.r_[[5.0, -5.0, 0.0], [0, 0, 0, 1.05], good[7:]], schema.WORKSPACE_BOUNDS)  # rounding: normalized
     lo, hi = np.array(schema.WORKSPACE_BOUNDS[:3]), np.array(schema.WORKSPACE_BOUNDS[3:])
     assert np.all(pos >= lo) and np.all(pos <= hi) and np.isclose(np.linalg.norm(rot.as_quat()), 1)
 

@@ -16,7 +16,7 @@ import pytest
 
 from conversion import rlbench
 from conversion.reader import dataset_problems, open_dataset
-from conversion.staging import KILL_AT_ENV, staging_dir
+from conversion.write_path import KILL_AT_ENV, staging_dir
 from lerobot_peract3d import schema
 from rlbench_episode import CAMERAS, write_episode
 

@@ -1,6 +1,7 @@
-"""The four PerAct cameras: where they sit, how they render, and how each frame is checked before use.
+"""Rendering a robosuite world's cameras: RGB, metric depth and calibration, each frame checked before use.
 
-The recorder and the eval env both render through `render_cameras`, so calibration and validation exist once.
+Every world renders through `render_cameras`, so calibration and validation exist once; where a world's cameras
+sit is the world's own (sim/drawer/world.py, sim/libero/world.py).
 """
 
 from __future__ import annotations
@@ -10,21 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from lerobot_peract3d.schema import CAMERAS
-
-WRIST_CAMERA_MJ = "robot0_eye_in_hand"  # robosuite's Panda hand camera
-# Static cameras: name -> (position, look-at point, vertical field of view in degrees). World frame, metres.
-STATIC_CAMERAS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float], float]] = {
-    "front": ((1.05, 0.0, 1.75), (0.05, 0.0, 1.05), 55.0),
-    "left_shoulder": ((-0.55, 0.65, 1.65), (0.15, 0.0, 1.05), 55.0),
-    "right_shoulder": ((-0.55, -0.65, 1.65), (0.15, 0.0, 1.05), 55.0),
-}
-
-
-def mujoco_camera_name(cam: str) -> str:
-    if cam not in CAMERAS:
-        raise ValueError(f"unknown camera {cam!r}; expected one of {CAMERAS}")
-    return WRIST_CAMERA_MJ if cam == "wrist" else cam
+WRIST_CAMERA_MJ = "robot0_eye_in_hand"  # robosuite's Panda hand camera, in every robosuite world
 
 
 def look_at_quat_wxyz(pos, target) -> np.ndarray:
@@ -39,9 +26,10 @@ def look_at_quat_wxyz(pos, target) -> np.ndarray:
     return np.array([xyzw[3], xyzw[0], xyzw[1], xyzw[2]])
 
 
-def add_static_cameras(arena) -> None:
-    """Put the front and shoulder cameras into a robosuite arena."""
-    for name, (pos, target, fovy) in STATIC_CAMERAS.items():
+def add_look_at_cameras(arena, cameras: dict[str, tuple[tuple[float, float, float], tuple[float, float, float], float]]
+                        ) -> None:
+    """Put cameras into a robosuite arena: name -> (position, look-at point, vertical field of view in degrees)."""
+    for name, (pos, target, fovy) in cameras.items():
         arena.set_camera(camera_name=name, pos=list(pos), quat=list(look_at_quat_wxyz(pos, target)),
                          camera_attribs={"fovy": str(fovy)})
 
@@ -75,13 +63,13 @@ def validate_frame(cam: str, rgb: np.ndarray, depth_normalized: np.ndarray) -> N
             f"(min {np.nanmin(depth_normalized):.3g}); a cold numba cache does this: run `python -m lerobot_peract3d.sim.prime`")
 
 
-def render_cameras(sim, height: int, width: int, cameras=CAMERAS) -> dict[str, CameraFrame]:
-    """Render RGB and metric depth from each camera with its calibration at this instant."""
+def render_cameras(sim, height: int, width: int, mujoco_names: dict[str, str]) -> dict[str, CameraFrame]:
+    """Render RGB and metric depth from each camera (our name -> the MuJoCo camera's) with its calibration at this
+    instant."""
     from robosuite.utils import camera_utils
 
     frames = {}
-    for cam in cameras:
-        mj_name = mujoco_camera_name(cam)
+    for cam, mj_name in mujoco_names.items():
         rgb, depth = sim.render(width=width, height=height, camera_name=mj_name, depth=True)
         rgb, depth = np.flipud(rgb), np.flipud(depth)  # OpenGL rows run bottom-up
         validate_frame(cam, rgb, depth)

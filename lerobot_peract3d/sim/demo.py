@@ -1,33 +1,39 @@
-"""One expert demonstration, step by step, with its keyframes and keyframe actions.
+"""One expert demonstration in any world, step by step, with its keyframes and keyframe actions.
 
 The recorder writes these to a dataset; the expert check replays their keyframes. Frame t is the state in which
-command t was chosen (LeRobot's convention), rendered only if cameras are asked for.
+command t was chosen (LeRobot's convention). The simulator's state is kept at every frame and the cameras render
+afterwards only the frames that are stored (`render_demo_frames`): the same pixels as rendering while the expert
+runs, at a fraction of the cost when PerAct's replay keeps one frame in ten.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from lerobot_peract3d.keyframes import arrived_frames, find_keyframes, next_keyframe_index, peract_time
 from lerobot_peract3d.schema import ACTION_DIM, STATE_SLICES
 from lerobot_peract3d.sim.cameras import CameraFrame
-from lerobot_peract3d.sim.expert import run_expert
-from lerobot_peract3d.sim.motion import GRIPPER_OPEN
-from lerobot_peract3d.sim.world import CabinetWorld, EpisodeSpec
+from lerobot_peract3d.sim.motion import GRIPPER_OPEN, Waypoint, run_waypoints
+from lerobot_peract3d.sim.world import World, state_vector
+
+Expert = Callable[[World], Iterable[Waypoint]]  # a world's scripted expert: its waypoints for the current episode
 
 
 @dataclass
 class Demo:
-    episode: EpisodeSpec
+    episode: Any  # the world's episode description
+    instruction: str
     success: bool
     states: np.ndarray  # (T, 11) observation.state, time filled in from the keyframes
     commands: np.ndarray  # (T, 7) the OSC command sent at each frame
     joint_vel: np.ndarray  # (T, 7)
     gripper_open: np.ndarray  # (T,) 1 if the command at t opens the gripper
-    contact: np.ndarray  # (T,) robot touching the cabinet
-    frames: list[dict[str, CameraFrame]] = field(default_factory=list)  # (T) per camera, if rendered
+    contact: np.ndarray  # (T,) robot touching the scene
+    sim_states: list[np.ndarray]  # (T) the simulator's state at each frame, for rendering it later
     keyframes: list[int] = field(default_factory=list)
 
     @property
@@ -61,29 +67,38 @@ class Demo:
         return np.stack([by_frame[int(t)] for t in nxt])
 
 
-def record_demo(world: CabinetWorld, episode: EpisodeSpec, render: bool = True) -> Demo:
-    """Reset to `episode`, run the expert, and keep every control step."""
+def record_demo(world: World, episode, expert: Expert) -> Demo:
+    """Reset to `episode`, run the expert, and keep every control step (cameras: `render_demo_frames`)."""
     world.reset_episode(episode)
-    states, commands, joint_vel, grip, contact, frames = [], [], [], [], [], []
+    states, commands, joint_vel, grip, contact, sim_states = [], [], [], [], [], []
     last_open = [1.0]
 
     def on_step(command: np.ndarray) -> None:
-        states.append(world.state_vector(last_open[0], 0))
+        states.append(state_vector(world, last_open[0], 0))
         commands.append(command.astype(np.float32))
         joint_vel.append(world.joint_velocities())
         is_open = 1.0 if command[-1] == GRIPPER_OPEN else 0.0
         grip.append(is_open)
         last_open[0] = is_open
-        contact.append(world.robot_touches_cabinet())
-        if render:
-            frames.append(world.render_frames())
+        contact.append(world.robot_in_contact())
+        sim_states.append(world.sim_state())
 
-    success = run_expert(world, on_step)
-    demo = Demo(episode=episode, success=success, states=np.stack(states), commands=np.stack(commands),
-                joint_vel=np.stack(joint_vel), gripper_open=np.asarray(grip), contact=np.asarray(contact),
-                frames=frames)
+    success = run_waypoints(world, expert(world), on_step)
+    demo = Demo(episode=episode, instruction=world.instruction, success=success, states=np.stack(states),
+                commands=np.stack(commands), joint_vel=np.stack(joint_vel), gripper_open=np.asarray(grip),
+                contact=np.asarray(contact), sim_states=sim_states)
     demo.keyframes = find_keyframes(demo.joint_vel, demo.gripper_open, demo.states[:, :3], demo.states[:, 3:7])
     # PerAct's time input: 1 - 2 k / K with k the keyframes reached so far (the same count the eval env uses)
     reached = np.searchsorted(np.asarray(demo.keyframes), np.arange(demo.num_frames), side="right")
     demo.states[:, STATE_SLICES["time"]] = peract_time(reached)[:, None]
     return demo
+
+
+def render_demo_frames(world: World, demo: Demo, frames: Iterable[int]) -> dict[int, dict[str, CameraFrame]]:
+    """Frame t -> its cameras, rendered from the simulator's state at t. Leaves the world at the last of them:
+    reset it before stepping again."""
+    out = {}
+    for t in frames:
+        world.restore_sim_state(demo.sim_states[t])
+        out[t] = world.render_frames()
+    return out

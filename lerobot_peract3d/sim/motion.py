@@ -1,12 +1,13 @@
-"""Reaching a gripper pose through robosuite's OSC delta controller: the one motion primitive of this world.
+"""Reaching a gripper pose through robosuite's OSC delta controller: the motion primitives of every world.
 
-The expert's phases and the keyframe env's actions both run through `move_to` and `set_gripper`, so a replayed
-keyframe moves the arm exactly as the demo did.
+The experts' waypoints (`run_waypoints`) and the keyframe env's actions both run through `move_to` and
+`set_gripper`, so a replayed keyframe moves the arm exactly as the demo did. They drive any `sim.world.World`.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
@@ -23,6 +24,17 @@ SETTLE_JOINT_VEL = STOP_VELOCITY  # at rest by the same rule that finds keyframe
 GRIPPER_OPEN, GRIPPER_CLOSE = -1.0, 1.0  # robosuite's gripper command
 
 StepHook = Callable[[np.ndarray], None]  # called before each control step with the command about to be sent
+
+
+@dataclass
+class Waypoint:
+    """One phase of a scripted expert: reach a pose with the gripper held, then optionally actuate the gripper."""
+
+    name: str
+    pos: np.ndarray
+    rot: Rotation
+    gripper: float  # OSC gripper command held while moving; GRIPPER_OPEN or GRIPPER_CLOSE
+    then_gripper: float | None = None  # actuate the gripper to this once at the pose
 
 
 def osc_command(world, target_pos: np.ndarray, target_rot: Rotation, gripper: float) -> np.ndarray:
@@ -79,3 +91,13 @@ def set_gripper(world, gripper: float, on_step: StepHook | None = None, steps: i
     pos, rot = world.grip_pose()
     for _ in range(steps):
         step(world, osc_command(world, pos, rot, gripper), on_step)
+
+
+def run_waypoints(world, waypoints: Iterable[Waypoint], on_step: StepHook | None = None) -> bool:
+    """Execute an expert's waypoints in order; returns the world's success. `waypoints` may be a generator that
+    reads the world between waypoints (where an object ended up after a grasp, say)."""
+    for wp in waypoints:
+        move_to(world, wp.pos, wp.rot, wp.gripper, on_step)
+        if wp.then_gripper is not None:
+            set_gripper(world, wp.then_gripper, on_step)
+    return world.success()

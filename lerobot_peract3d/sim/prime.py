@@ -6,7 +6,7 @@ this has run once in a venv, the cache is warm for every later process.
 
 import numpy as np
 
-from lerobot_peract3d.sim.world import CabinetWorld, draw_episode
+from lerobot_peract3d.sim.drawer.world import CabinetWorld, draw_episode
 
 if __name__ == "__main__":
     world = CabinetWorld(draw_episode(0))

@@ -59,10 +59,6 @@ class CabinetSpec:
         level = {"bottom": 0, "middle": 1, "top": 2}[drawer]
         return self.plinth + self.wall + (level + 0.5) * self.drawer_height
 
-    def handle_local(self, drawer: str) -> np.ndarray:
-        """Centre of a closed drawer's handle bar in the cabinet frame."""
-        return np.array([self.depth / 2 + self.handle_standoff, 0.0, self.drawer_centre_z(drawer)])
-
 
 def spec_for(condition: str, rng: np.random.Generator) -> CabinetSpec:
     """The cabinet of one episode of a test condition; colours and textures are drawn from `rng`."""

@@ -1,4 +1,4 @@
-"""`--env.type=robosuite_drawer`: LeRobot's config for the keyframe env, and its gym ids.
+"""`--env.type=robosuite_drawer`: LeRobot's config for the drawer world's keyframe env, and its gym ids.
 
 Import-cheap on purpose (no robosuite): the gym entry point is a string, resolved only when an env is made.
 """
@@ -7,82 +7,17 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import gymnasium as gym
-import torch
-from lerobot.configs import FeatureType, PipelineFeatureType, PolicyFeature
+from lerobot.configs import PolicyFeature
 from lerobot.envs.configs import EnvConfig
-from lerobot.processor import (
-    ObservationProcessorStep,
-    PolicyProcessorPipeline,
-    ProcessorStepRegistry,
-)
 
 from lerobot_peract3d import schema
+from lerobot_peract3d.sim.env_config import (
+    register_gym_ids, rgbd_env_features, rgbd_env_processors, rgbd_features_map,
+)
 
 GYM_NAMESPACE = "gym_robosuite_drawer"
-ENTRY_POINT = "lerobot_peract3d.sim.keyframe_env:DrawerKeyframeEnv"
-
-
-def _register_gym_ids() -> None:
-    for condition in schema.CONDITIONS:
-        gym_id = f"{GYM_NAMESPACE}/{condition}"
-        if gym_id not in gym.registry:
-            gym.register(id=gym_id, entry_point=ENTRY_POINT, kwargs={"condition": condition})
-
-
-def _features() -> dict[str, PolicyFeature]:
-    h, w = schema.IMAGE_HEIGHT, schema.IMAGE_WIDTH
-    feats = {schema.ACTION_KEY: PolicyFeature(type=FeatureType.ACTION, shape=(schema.ACTION_DIM,)),
-             "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(schema.STATE_DIM,))}
-    for cam in schema.CAMERAS:
-        feats[f"pixels/{cam}"] = PolicyFeature(type=FeatureType.VISUAL, shape=(h, w, 3))
-        feats[schema.env_obs_key(schema.depth_key(cam))] = PolicyFeature(type=FeatureType.VISUAL, shape=(h, w, 1))
-        feats[schema.env_obs_key(schema.intrinsics_key(cam))] = PolicyFeature(type=FeatureType.STATE, shape=(9,))
-        feats[schema.env_obs_key(schema.extrinsics_key(cam))] = PolicyFeature(type=FeatureType.STATE, shape=(16,))
-    return feats
-
-
-def _features_map() -> dict[str, str]:
-    fmap = {schema.ACTION_KEY: schema.ACTION_KEY, "agent_pos": schema.STATE_KEY}
-    for cam in schema.CAMERAS:
-        fmap[f"pixels/{cam}"] = schema.rgb_key(cam)
-        for key in (schema.depth_key(cam), schema.intrinsics_key(cam), schema.extrinsics_key(cam)):
-            fmap[schema.env_obs_key(key)] = key
-    return fmap
-
-
-@ProcessorStepRegistry.register("peract3d_depth_channel_first")
-@dataclass
-class DepthChannelFirstStep(ObservationProcessorStep):
-    """The env's depth maps (B, H, W, 1), as gym images are laid out, -> (B, 1, H, W), the dataset's layout: LeRobot's
-    preprocess_observation makes `pixels` channel-first but passes other arrays through as they are. With this
-    step the policy reads one layout, from the dataset and the env alike. It also declares the env's depth unit
-    (metres) in the batch, so a policy trained on depth read in millimetres reads the env's right."""
-
-    def observation(self, observation: dict) -> dict:
-        out = dict(observation)
-        for cam in schema.CAMERAS:
-            key = schema.depth_key(cam)
-            if key not in out:
-                continue
-            d = torch.as_tensor(out[key])
-            if d.dim() == 3:  # one unbatched env
-                d = d[None]
-            if d.dim() != 4 or d.shape[-1] != 1:
-                raise ValueError(f"{key} from the env must be (B, H, W, 1) metres; got shape {tuple(d.shape)}")
-            out[key] = d.permute(0, 3, 1, 2).contiguous()  # (B, 1, H, W)
-            out[schema.DEPTH_SCALE_KEY] = torch.ones(d.shape[0], 1)  # metres per unit
-        return out
-
-    def transform_features(self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
-                           ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
-        obs = dict(features.get(PipelineFeatureType.OBSERVATION, {}))
-        for cam in schema.CAMERAS:
-            key = schema.depth_key(cam)
-            if key in obs and len(obs[key].shape) == 3:
-                h, w, c = obs[key].shape
-                obs[key] = PolicyFeature(type=obs[key].type, shape=(c, h, w))
-        return {**features, PipelineFeatureType.OBSERVATION: obs}
+ENTRY_POINT = "lerobot_peract3d.sim.drawer.env:DrawerKeyframeEnv"
+IMAGE_SIZE = (schema.IMAGE_HEIGHT, schema.IMAGE_WIDTH)
 
 
 @EnvConfig.register_subclass("robosuite_drawer")
@@ -97,8 +32,8 @@ class RobosuiteDrawerEnv(EnvConfig):
     # episode seed = seed_offset + lerobot-eval's seed + i: the default keeps eval seeds apart from recorded ones;
     # 0 replays the recording seeds (the training episodes), which is how the benchmark picks its checkpoint
     seed_offset: int = schema.EVAL_SEED_OFFSET
-    features: dict[str, PolicyFeature] = field(default_factory=_features)
-    features_map: dict[str, str] = field(default_factory=_features_map)
+    features: dict[str, PolicyFeature] = field(default_factory=lambda: rgbd_env_features(schema.CAMERAS, IMAGE_SIZE))
+    features_map: dict[str, str] = field(default_factory=lambda: rgbd_features_map(schema.CAMERAS))
 
     def __post_init__(self):
         if self.task not in schema.CONDITIONS:
@@ -106,8 +41,7 @@ class RobosuiteDrawerEnv(EnvConfig):
         schema.check_drawer(self.drawer, "--env.drawer")
 
     def get_env_processors(self):
-        """lerobot-eval runs these around the policy's own processors: depth channel-first before them."""
-        return PolicyProcessorPipeline(steps=[DepthChannelFirstStep()]), PolicyProcessorPipeline(steps=[])
+        return rgbd_env_processors()
 
     @property
     def gym_kwargs(self) -> dict:
@@ -115,4 +49,4 @@ class RobosuiteDrawerEnv(EnvConfig):
                 "max_episode_steps": self.episode_length}
 
 
-_register_gym_ids()
+register_gym_ids(GYM_NAMESPACE, ENTRY_POINT, schema.CONDITIONS, "condition")

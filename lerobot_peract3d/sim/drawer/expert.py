@@ -7,28 +7,17 @@ drawer's axis. Each phase ends at rest, which is what PerAct's keyframe heuristi
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from lerobot_peract3d.gripper_symmetry import nearest_mirror
-from lerobot_peract3d.sim.motion import GRIPPER_CLOSE, GRIPPER_OPEN, StepHook, move_to, set_gripper
+from lerobot_peract3d.sim.motion import GRIPPER_CLOSE, GRIPPER_OPEN, Waypoint
 
 PITCH_DEG = 30.0  # approach's angle below horizontal: at 45 deg the palm hits the handle above (0.15 m)
 PREGRASP_M = 0.10  # stand-off along the approach before the grasp
 GRASP_DEPTH_M = 0.004  # grip site this far past the bar's axis along the approach
 PULL_M = 0.21  # how far the hand pulls along the drawer axis
 RETREAT_M = 0.10
-
-
-@dataclass
-class Waypoint:
-    name: str
-    pos: np.ndarray
-    rot: Rotation
-    gripper: float  # OSC gripper command held while moving; GRIPPER_OPEN or GRIPPER_CLOSE
-    then_gripper: float | None = None  # actuate the gripper to this once at the pose
 
 
 def grasp_rotation(out_axis: np.ndarray, current: Rotation, pitch_deg: float | None = None) -> Rotation:
@@ -63,12 +52,3 @@ def plan(world) -> list[Waypoint]:
         Waypoint("pull", pulled, rot, GRIPPER_CLOSE, then_gripper=GRIPPER_OPEN),
         Waypoint("retreat", pulled - RETREAT_M * approach, rot, GRIPPER_OPEN),
     ]
-
-
-def run_expert(world, on_step: StepHook | None = None) -> bool:
-    """Open the episode's drawer; returns the world's success."""
-    for wp in plan(world):
-        move_to(world, wp.pos, wp.rot, wp.gripper, on_step)
-        if wp.then_gripper is not None:
-            set_gripper(world, wp.then_gripper, on_step)
-    return world.success()

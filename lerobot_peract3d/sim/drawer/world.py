@@ -9,7 +9,6 @@ import os
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from robosuite.controllers import load_composite_controller_config
 from robosuite.environments.manipulation.manipulation_env import ManipulationEnv
@@ -17,10 +16,11 @@ from robosuite.models.arenas import TableArena
 from robosuite.models.objects import MujocoXMLObject
 from robosuite.models.tasks import ManipulationTask
 
-from lerobot_peract3d.keyframes import peract_time
-from lerobot_peract3d.schema import CAMERAS, CONDITIONS, DRAWERS, IMAGE_HEIGHT, IMAGE_WIDTH, STATE_DIM, check_drawer
-from lerobot_peract3d.sim.cabinet import CabinetSpec, spec_for, write_cabinet_xml
-from lerobot_peract3d.sim.cameras import CameraFrame, add_static_cameras, render_cameras
+from lerobot_peract3d import schema
+from lerobot_peract3d.schema import CAMERAS, CONDITIONS, DRAWERS, IMAGE_HEIGHT, IMAGE_WIDTH, check_drawer
+from lerobot_peract3d.sim.cameras import WRIST_CAMERA_MJ, CameraFrame, add_look_at_cameras, render_cameras
+from lerobot_peract3d.sim.drawer.cabinet import CabinetSpec, spec_for, write_cabinet_xml
+from lerobot_peract3d.sim.world import RobosuiteArm
 
 SUCCESS_OPENING_M = 0.15  # a drawer counts as open once its slide joint is past 15 cm
 TABLE_TOP_Z = 0.8
@@ -34,6 +34,13 @@ CABINET_YAW_RANGE_DEG = (-45.0, 45.0)
 # second word of an episode's seed sequence: the placement draw gets a stream of its own, apart from other
 # generators seeded with the same episode seed
 EPISODE_DRAW_STREAM = 7103
+# The static cameras: name -> (position, look-at point, vertical field of view in degrees). World frame, metres.
+STATIC_CAMERAS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float], float]] = {
+    "front": ((1.05, 0.0, 1.75), (0.05, 0.0, 1.05), 55.0),
+    "left_shoulder": ((-0.55, 0.65, 1.65), (0.15, 0.0, 1.05), 55.0),
+    "right_shoulder": ((-0.55, -0.65, 1.65), (0.15, 0.0, 1.05), 55.0),
+}
+MUJOCO_CAMERAS = {cam: WRIST_CAMERA_MJ if cam == "wrist" else cam for cam in CAMERAS}
 
 
 @dataclass(frozen=True)
@@ -75,8 +82,13 @@ def _panda_osc_config() -> dict:
     return cfg
 
 
-class CabinetWorld(ManipulationEnv):
-    """robosuite env of the drawer task. Call `reset_episode(spec)`; cameras render only when asked."""
+class CabinetWorld(RobosuiteArm, ManipulationEnv):
+    """robosuite env of the drawer task, a `sim.world.World`. Call `reset_episode(spec)`; cameras render only when
+    asked."""
+
+    cameras = CAMERAS
+    scene_bounds = schema.WORKSPACE_BOUNDS
+    source = schema.SOURCE_ROBOSUITE
 
     def __init__(self, episode: EpisodeSpec | None = None, image_size: tuple[int, int] = (IMAGE_HEIGHT, IMAGE_WIDTH),
                  fast_render: bool = True, control_freq: int = 20):
@@ -105,7 +117,7 @@ class CabinetWorld(ManipulationEnv):
         robot.robot_model.set_base_xpos(robot.robot_model.base_xpos_offset["table"](TABLE_SIZE_M[0]))
         arena = TableArena(table_full_size=TABLE_SIZE_M, table_offset=(0.0, 0.0, TABLE_TOP_Z))
         arena.set_origin([0, 0, 0])
-        add_static_cameras(arena)
+        add_look_at_cameras(arena, STATIC_CAMERAS)
         xml_path = write_cabinet_xml(self.episode.cabinet)
         try:  # robosuite parses the file here; every reset writes a new one, so none is kept
             self.cabinet = MujocoXMLObject(xml_path, name="cabinet", joints=None, obj_type="all",
@@ -126,7 +138,6 @@ class CabinetWorld(ManipulationEnv):
         self.cabinet_body_id = self.sim.model.body_name2id(self.cabinet.root_body)
         self.slide_qpos_addr = {d: self.sim.model.get_joint_qpos_addr(f"{p}{d}_slide") for d in DRAWERS}
         self.handle_site_id = {d: self.sim.model.site_name2id(f"{p}{d}_handle") for d in DRAWERS}
-        self.grip_site_id = self.robots[0].eef_site_id["right"]
 
     def _reset_internal(self):
         super()._reset_internal()
@@ -150,11 +161,33 @@ class CabinetWorld(ManipulationEnv):
     def reward(self, action=None):
         return float(self._check_success())
 
-    # ---- our API ----
-    def reset_episode(self, episode: EpisodeSpec) -> dict:
-        self.episode = episode
-        return self.reset()
+    # ---- sim.world.World ----
+    @property
+    def robosuite_env(self):
+        return self
 
+    def reset_episode(self, episode: EpisodeSpec) -> None:
+        self.episode = episode
+        self.reset()
+
+    @property
+    def instruction(self) -> str:
+        return schema.instruction(self.episode.drawer)
+
+    @property
+    def control_steps(self) -> int:
+        return self.timestep
+
+    def robot_in_contact(self) -> bool:
+        robot = self.robots[0]
+        return bool(self.check_contact(robot.robot_model, self.cabinet)
+                    or self.check_contact(robot.gripper["right"], self.cabinet))
+
+    def render_frames(self, cameras=None, size=None) -> dict[str, CameraFrame]:
+        h, w = size or self.image_size
+        return render_cameras(self.sim, h, w, {cam: MUJOCO_CAMERAS[cam] for cam in (cameras or self.cameras)})
+
+    # ---- the drawer task's own readouts (its expert) ----
     def drawer_opening(self, drawer: str) -> float:
         return float(self.sim.data.qpos[self.slide_qpos_addr[drawer]])
 
@@ -164,31 +197,3 @@ class CabinetWorld(ManipulationEnv):
     def drawer_out_axis(self) -> np.ndarray:
         """Unit world vector along which the drawers open."""
         return np.array(self.sim.data.body_xmat[self.cabinet_body_id]).reshape(3, 3)[:, 0]
-
-    def grip_pose(self) -> tuple[np.ndarray, Rotation]:
-        """Grip site position and orientation (the site the OSC controller tracks)."""
-        pos = np.array(self.sim.data.site_xpos[self.grip_site_id])
-        return pos, Rotation.from_matrix(np.array(self.sim.data.site_xmat[self.grip_site_id]).reshape(3, 3))
-
-    def finger_qpos(self) -> np.ndarray:
-        robot = self.robots[0]
-        return np.array(self.sim.data.qpos[robot._ref_gripper_joint_pos_indexes["right"]])
-
-    def joint_velocities(self) -> np.ndarray:
-        return np.array(self.sim.data.qvel[self.robots[0]._ref_joint_vel_indexes])
-
-    def robot_touches_cabinet(self) -> bool:
-        robot = self.robots[0]
-        return bool(self.check_contact(robot.robot_model, self.cabinet)
-                    or self.check_contact(robot.gripper["right"], self.cabinet))
-
-    def state_vector(self, gripper_open: float, keyframe_step: int) -> np.ndarray:
-        """observation.state (schema.STATE_NAMES): grip pose, gripper state, fingers, PerAct's time."""
-        pos, rot = self.grip_pose()
-        state = np.concatenate([pos, rot.as_quat(), [gripper_open], self.finger_qpos(), [peract_time(keyframe_step)]])
-        assert state.shape == (STATE_DIM,)
-        return state.astype(np.float32)
-
-    def render_frames(self, cameras=CAMERAS) -> dict[str, CameraFrame]:
-        h, w = self.image_size
-        return render_cameras(self.sim, h, w, cameras)
