@@ -9,8 +9,10 @@ then `lerobot-eval` of its last checkpoint on every condition, on the validation
 `--env.seed_offset=0`: never the evaluation seeds), then `benchmarks.reconstruction_quality` on the validation
 demos. Every step runs on one thread, `--jobs` at once; finished steps are reused (a reused training must hold the
 cell's recipe: table1's check). After each cell the report is rewritten (`--report`.json / .md / .png) from every
-finished cell under `--out`, so an interrupted grid keeps what it finished and several processes can share `--out`
-on disjoint cells; a progress line per cell gives the time it took and an ETA.
+finished cell under `--out` and every finished cell of an earlier report (`--reuse`, default the committed
+docs/results/ablation.json, refused if its settings differ from today's), so an interrupted grid keeps what it
+finished and several processes can share `--out` on disjoint cells; a progress line per cell gives the time it
+took and an ETA.
 
 The report: success per cell and condition; per setting, each row's mean and range over seeds; the paired
 difference of each reconstruction row against PerAct (same training seeds, same episode seeds) with a 95%
@@ -34,15 +36,12 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.common import (
-    BIN, REPO_ID, TRAIN_SEED, VALIDATION_DATA, VALIDATION_DEMOS, VALIDATION_SEED, check_trained_with, evaluate,
-    record_demos, run, training_recipe,
+    REPO_ID, ROWS, TRAIN_SEED, VALIDATION_DATA, VALIDATION_DEMOS, VALIDATION_SEED, check_trained_with, evaluate,
+    record_demos, run, train_command, training_recipe,
 )
-from benchmarks.table1 import ROWS
-from lerobot_peract3d.upgrade_checkpoint import upgrade
 from lerobot_peract3d.schema import CONDITIONS
 
 BASELINE = "PerAct"
-MODES = {"PerAct": "none", "w/ Full Reconstruction": "full", "w/ Masked Reconstruction": "masked"}
 SUMMARY_EFFECT_POINTS = 5.0  # the difference whose seed count the report gives
 BOOTSTRAP_DRAWS = 10_000
 # docs/results/decision_rules/decision_rule_ablation.txt, written before the grid ran
@@ -73,15 +72,6 @@ SETTINGS = {
 }
 
 
-# Cells of the "recipe" setting that ran before this benchmark, with the same recipe, data and validation seeds:
-# (seed) -> (the committed closed_loop_validation JSON, its checkpoint folder per row). Their first --episodes
-# episodes per condition are reused; their checkpoints are not kept, so they have no reconstruction scores.
-COMMITTED_RECIPE_CELLS = {
-    1000: ("docs/results/closed_loop_validation_window.json", "outputs/table1_finger"),
-    1001: ("docs/results/closed_loop_validation_window_seed1001.json", "outputs/table1_finger_seed1001"),
-}
-
-
 @dataclass(frozen=True)
 class Cell:
     setting: str
@@ -97,22 +87,6 @@ def train_args(setting: Setting, steps: int) -> list[str]:
     return [f"{k}={v}" for k, v in setting.policy.items()] + [f"scheduler_decay_steps={steps}"]
 
 
-def committed_cell(cell: Cell, episodes: int, conditions: list[str]) -> dict | None:
-    """A recipe cell from COMMITTED_RECIPE_CELLS, or None."""
-    if cell.setting != "recipe" or cell.seed not in COMMITTED_RECIPE_CELLS:
-        return None
-    path, run = COMMITTED_RECIPE_CELLS[cell.seed]
-    report = json.loads(Path(path).read_text())
-    if report["seed"] != VALIDATION_SEED or report["episodes"] < episodes:
-        raise RuntimeError(f"{path} does not hold validation episodes {VALIDATION_SEED} to {VALIDATION_SEED + episodes - 1}")
-    checkpoint = f"{run}/budget_1/{Path(ROWS[cell.row][0]).stem}/train/checkpoints/002500/pretrained_model"
-    cells = report["results"][checkpoint]["cells"]
-    return {"setting": cell.setting, "row": cell.row, "seed": cell.seed, "steps": 2500, "source": path,
-            "train_seconds": None, "cell_seconds": 0.0,
-            "successes": {c: [bool(s) for s in cells[c]["per_episode"][:episodes]] for c in conditions},
-            "reconstruction_quality": {"note": "checkpoint not kept"}}
-
-
 def cell_steps(setting: str, budget: float) -> int:
     """A cell's training steps: the setting's, scaled by --budget."""
     return max(10, round(SETTINGS[setting].steps * budget))
@@ -124,16 +98,33 @@ def is_finished_as_asked(cell_result: dict, args: argparse.Namespace) -> bool:
             and all(len(cell_result["successes"].get(c, [])) == args.episodes for c in args.conditions))
 
 
-def reusable_cell(cell: Cell, args: argparse.Namespace) -> dict | None:
-    """The cell's results when a committed run or an earlier process already finished it as asked, else None."""
-    if args.budget == 1 and (done := committed_cell(cell, args.episodes, args.conditions)) is not None:
-        return done
+def reported_cells(args: argparse.Namespace) -> list[dict]:
+    """The finished cells of an earlier report (--reuse), as asked, whose setting is still the one that report ran
+    (a report of another recipe is refused, not mixed in)."""
+    if args.reuse is None or not args.reuse.is_file():
+        return []
+    report = json.loads(args.reuse.read_text())
+    cut = [{**c, "successes": {k: v[:args.episodes] for k, v in c["successes"].items()}} for c in report["cells"]]
+    cells = [c for c in cut if c["setting"] in SETTINGS and is_finished_as_asked(c, args)]
+    for setting in {c["setting"] for c in cells}:
+        if report["settings"].get(setting) != json.loads(json.dumps(SETTINGS[setting].__dict__)):
+            raise RuntimeError(f"{args.reuse} ran setting {setting!r} as {report['settings'].get(setting)}, not as "
+                               f"{SETTINGS[setting].__dict__} now: pass another --reuse")
+        if report["validation_seed"] != VALIDATION_SEED:
+            raise RuntimeError(f"{args.reuse} holds validation seeds from {report['validation_seed']}, not "
+                               f"{VALIDATION_SEED}: pass another --reuse")
+    return [{**c, "successes": {k: c["successes"][k] for k in args.conditions}} for c in cells]
+
+
+def reusable_cell(cell: Cell, args: argparse.Namespace, reported: list[dict]) -> dict | None:
+    """The cell's results when an earlier process (under --out) or an earlier report finished it as asked."""
     result_json = cell.folder(args.out) / "cell.json"
     if result_json.is_file():
         done = json.loads(result_json.read_text())
         if is_finished_as_asked(done, args):
             return done
-    return None
+    return next((c for c in reported if (c["setting"], c["row"], c["seed"]) == (cell.setting, cell.row, cell.seed)),
+                None)
 
 
 def run_cell(cell: Cell, args: argparse.Namespace, slots: threading.Semaphore) -> dict:
@@ -153,14 +144,11 @@ def run_cell(cell: Cell, args: argparse.Namespace, slots: threading.Semaphore) -
         if train_dir.exists():  # a cell cut off mid-training (it saves its last step only): train it again
             print(f"{train_dir}: unfinished training, started again", flush=True)
             shutil.rmtree(train_dir)
-        run([str(BIN / "lerobot-train"), f"--config_path={config}", f"--dataset.root={setting.data()}",
-             f"--dataset.repo_id={REPO_ID}", f"--steps={steps}", f"--save_freq={steps}", f"--seed={cell.seed}",
-             f"--output_dir={train_dir}"] + [f"--policy.{a}" for a in extra],
+        run(train_command(config, setting.data(), train_dir, steps, seed=cell.seed, policy_args=extra),
             train_dir.with_suffix(".log"), threads=1, slots=slots)
         train_seconds = time.perf_counter() - start
     check_trained_with(last, recipe)
     model = last / "pretrained_model"
-    upgrade(model)  # a training of the code with the query decoder's two-channel head (a no-op otherwise)
     trained_seed = json.loads((model / "train_config.json").read_text())["seed"]
     if trained_seed != cell.seed:
         raise RuntimeError(f"{model} was trained with seed {trained_seed}, not {cell.seed}: remove its run")
@@ -180,20 +168,17 @@ def run_cell(cell: Cell, args: argparse.Namespace, slots: threading.Semaphore) -
     return result
 
 
-def finished_cells(args: argparse.Namespace) -> list[dict]:
+def finished_cells(args: argparse.Namespace, reported: list[dict]) -> list[dict]:
     """Every finished cell under --out with these episodes and conditions, from this run or another (several
-    ablation processes may share --out on disjoint cells: the report holds them all), and the committed ones."""
+    ablation processes may share --out on disjoint cells: the report holds them all), and those of the earlier
+    report that --out lacks."""
     cells = []
     for path in sorted(args.out.glob("*/*/seed*/cell.json")):
         c = json.loads(path.read_text())
         if is_finished_as_asked(c, args):
             cells.append({**c, "successes": {k: c["successes"][k] for k in args.conditions}})
-    if args.budget == 1:
-        for seed in COMMITTED_RECIPE_CELLS:
-            for row in MODES:
-                if not any((c["setting"], c["row"], c["seed"]) == ("recipe", row, seed) for c in cells):
-                    cells.append(committed_cell(Cell("recipe", row, seed), args.episodes, args.conditions))
-    return cells
+    have = {(c["setting"], c["row"], c["seed"]) for c in cells}
+    return cells + [c for c in reported if (c["setting"], c["row"], c["seed"]) not in have]
 
 
 def success_matrix(cells: list[dict], setting: str, row: str, seeds: list[int], conditions: list[str]) -> np.ndarray:
@@ -224,7 +209,7 @@ def summarize(cells: list[dict], conditions: list[str]) -> dict:
     out = {}
     for setting in dict.fromkeys(c["setting"] for c in cells):
         rng = np.random.default_rng(0)  # per setting: cells of another setting do not move its intervals
-        rows = {r: sorted(c["seed"] for c in cells if c["setting"] == setting and c["row"] == r) for r in MODES}
+        rows = {r: sorted(c["seed"] for c in cells if c["setting"] == setting and c["row"] == r) for r in ROWS}
         entry = {"description": SETTINGS[setting].description, "rows": {}, "paired": {}}
         for r, seeds in rows.items():
             if seeds:
@@ -232,7 +217,7 @@ def summarize(cells: list[dict], conditions: list[str]) -> dict:
                 pct = 100 * m.mean(1)
                 entry["rows"][r] = {"seeds": seeds, "success_pct": [float(x) for x in pct], "mean": float(pct.mean()),
                                     "min": float(pct.min()), "max": float(pct.max())}
-        for r in MODES:
+        for r in ROWS:
             if r == BASELINE:
                 continue
             common = sorted(set(rows[r]) & set(rows[BASELINE]))
@@ -249,7 +234,7 @@ def reading(entry: dict) -> dict:
     """The decision rule applied to one setting's summary: 'partial' (too few seeds, nothing is read),
     'saturated', or per reconstruction row 'helps' / 'hurts' / 'no difference we can detect' by its interval."""
     rows = entry["rows"]
-    if any(len(rows.get(r, {}).get("seeds", [])) < SEEDS_TO_READ for r in MODES):
+    if any(len(rows.get(r, {}).get("seeds", [])) < SEEDS_TO_READ for r in ROWS):
         return {"status": "partial", "rows": {}}
     if all(v["mean"] >= SATURATED_PCT for v in rows.values()):
         return {"status": "saturated", "rows": {}}
@@ -265,7 +250,7 @@ def markdown(cells: list[dict], summary: dict, conditions: list[str], episodes: 
              f"(`--env.seed_offset=0`), {episodes} episodes per condition; successes per cell.", "",
              "| setting | row | seed | " + " | ".join(conditions) + " | total | hidden IoU | visible IoU "
              "| hidden RGB err | train min |", "|" + "---|" * (len(conditions) + 8)]
-    for c in sorted(cells, key=lambda c: (c["setting"], list(MODES).index(c["row"]), c["seed"])):
+    for c in sorted(cells, key=lambda c: (c["setting"], list(ROWS).index(c["row"]), c["seed"])):
         q = c["reconstruction_quality"]
         iou = [f"{q[k]['occupancy_iou']:.2f}" if k in q else "-" for k in ("hidden", "visible")]
         rgb = f"{q['hidden']['rgb_error']:.3f}" if "hidden" in q else "-"
@@ -306,13 +291,13 @@ def plot(summary: dict, path: Path) -> None:
     fig, ax = plt.subplots(figsize=(9, 4))
     ticks, labels = [], []
     for i, (setting, entry) in enumerate(summary.items()):
-        base = i * (len(MODES) + 1)
+        base = i * (len(ROWS) + 1)
         seeds = sorted({s for v in entry["rows"].values() for s in v["seeds"]})
         for seed in seeds:  # one training seed across the rows: the pairing the differences use
             xs, ys = zip(*[(base + j, v["success_pct"][v["seeds"].index(seed)])
-                           for j, v in enumerate(entry["rows"].get(r) for r in MODES) if v and seed in v["seeds"]])
+                           for j, v in enumerate(entry["rows"].get(r) for r in ROWS) if v and seed in v["seeds"]])
             ax.plot(xs, ys, color="0.8", lw=0.8, zorder=1)
-        for j, r in enumerate(MODES):
+        for j, r in enumerate(ROWS):
             if r not in entry["rows"]:
                 continue
             x = base + j
@@ -355,7 +340,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.ablation", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
-    ap.add_argument("--rows", nargs="+", default=list(MODES), choices=list(MODES))
+    ap.add_argument("--rows", nargs="+", default=list(ROWS), choices=list(ROWS))
     ap.add_argument("--seeds", nargs="+", type=int, default=[1000, 1001, 1002], help="training seeds")
     ap.add_argument("--episodes", type=int, default=10, help="validation episodes per condition (seeds from 1000)")
     ap.add_argument("--conditions", nargs="+", default=list(CONDITIONS), choices=list(CONDITIONS))
@@ -365,6 +350,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=Path("outputs/ablation"))
     ap.add_argument("--report", type=Path, default=Path("outputs/ablation/ablation"),
                     help="path stem of the report (.json, .md, .png)")
+    ap.add_argument("--reuse", type=Path, default=Path("docs/results/ablation.json"),
+                    help="an earlier report whose finished cells are taken as they are (a missing file: none)")
     ap.add_argument("--report-only", action="store_true",
                     help="rewrite the report from the finished cells under --out and run nothing")
     args = ap.parse_args(argv)
@@ -373,7 +360,7 @@ def main(argv=None) -> int:
     if BASELINE not in args.rows:
         ap.error(f"--rows must include {BASELINE}: the differences are paired against it")
     if args.report_only:
-        write_report(finished_cells(args), args)
+        write_report(finished_cells(args, reported_cells(args)), args)
         return 0
     for name in args.settings:
         s = SETTINGS[name]
@@ -383,7 +370,8 @@ def main(argv=None) -> int:
 
     # seed-major: an interrupted grid holds whole seeds of every setting, each row paired with PerAct
     grid = [Cell(s, r, seed) for seed in args.seeds for s in args.settings for r in args.rows]
-    reused = {cell: done for cell in grid if (done := reusable_cell(cell, args)) is not None}
+    reported = reported_cells(args)
+    reused = {cell: done for cell in grid if (done := reusable_cell(cell, args, reported)) is not None}
     to_run = [cell for cell in grid if cell not in reused]
     print(f"grid: {len(grid)} cells, {len(reused)} already finished, {len(to_run)} to run", flush=True)
 
@@ -400,7 +388,7 @@ def main(argv=None) -> int:
     def one(cell: Cell) -> None:
         result = run_cell(cell, args, slots)
         with lock:
-            write_report(finished_cells(args), args)
+            write_report(finished_cells(args, reported), args)
             ran_seconds.append(result["cell_seconds"])
             elapsed = time.perf_counter() - start
             eta = eta_seconds(ran_seconds, len(to_run) - len(ran_seconds), args.jobs)
@@ -410,7 +398,7 @@ def main(argv=None) -> int:
     with ThreadPoolExecutor(args.jobs) as pool:
         for f in [pool.submit(one, cell) for cell in to_run]:
             f.result()
-    everything = finished_cells(args)
+    everything = finished_cells(args, reported)
     write_report(everything, args)
     print(markdown(everything, summarize(everything, args.conditions), args.conditions, args.episodes))
     print(f"grid: {len(grid)} cells in {(time.perf_counter() - start) / 60:.0f} min")

@@ -25,15 +25,16 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.common import ROW_NAMES
+
 CONFIG = "configs/rlbench_open_drawer.json"
-ROWS = {"none": "PerAct", "full": "w/ Full Reconstruction", "masked": "w/ Masked Reconstruction"}
 
 
 def parse_args(argv=None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.rlbench_loo", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--src", type=Path, default=Path("../shared/data/rlbench/open_drawer/all_variations/episodes"))
-    ap.add_argument("--rows", nargs="+", choices=list(ROWS), default=list(ROWS))
+    ap.add_argument("--rows", nargs="+", choices=list(ROW_NAMES), default=list(ROW_NAMES))
     ap.add_argument("--folds", type=int, nargs="+", default=None, help="held-out episode numbers (default: all)")
     ap.add_argument("--train-demos", type=int, default=None,
                     help="train on this many of the other demos (default all): fold k takes episodes k+1, k+2, ... "
@@ -58,16 +59,15 @@ def import_fold(src: Path, out: Path, episodes: list[int], name: str) -> Path:
 
 
 def train(data: Path, row: str, run_dir: Path, args: argparse.Namespace, slots: threading.Semaphore) -> tuple[Path, float]:
-    from benchmarks.common import run
+    from benchmarks.common import run, train_command
 
     ckpt = run_dir / "checkpoints" / "last" / "pretrained_model"
     if (ckpt / "model.safetensors").is_file():
         return ckpt, float("nan")
     start = time.perf_counter()
-    run([str(Path(sys.executable).with_name("lerobot-train")), f"--config_path={CONFIG}",
-         f"--dataset.root={data}", f"--dataset.repo_id=local/{data.name}", f"--policy.reconstruction={row}",
-         f"--steps={args.steps}", f"--save_freq={args.steps}", f"--batch_size={args.batch_size}",
-         f"--seed={args.seed}", "--log_freq=50", f"--output_dir={run_dir}"],
+    run(train_command(CONFIG, data, run_dir, args.steps, repo_id=f"local/{data.name}", seed=args.seed,
+                      policy_args=[f"reconstruction={row}"],
+                      extra=[f"--batch_size={args.batch_size}", "--log_freq=50"]),
         run_dir.with_suffix(".log"), threads=1, slots=slots)
     return ckpt, time.perf_counter() - start
 
@@ -104,7 +104,7 @@ def table(results: list[dict]) -> str:
     for r in results:
         for e in r["keyframes"]:
             xyz = ", ".join(f"{x:+.1f}" for x in e["error_xyz_cm"])
-            lines.append(f"| {ROWS[r['row']]} | {r['fold']} | {e['keyframe']} | {e['translation_cm']:.2f} | {xyz} | "
+            lines.append(f"| {ROW_NAMES[r['row']]} | {r['fold']} | {e['keyframe']} | {e['translation_cm']:.2f} | {xyz} | "
                          f"{e['rotation_deg']:.1f} | {'yes' if e['gripper_ok'] else 'no'} | {e['to_training_cm']:.2f} |")
     lines += ["", "| row | median translation cm | max translation cm | median rotation deg | max rotation deg | "
               "gripper | keyframes < 2 cm and < 10 deg |", "|---|---|---|---|---|---|---|"]
@@ -112,7 +112,7 @@ def table(results: list[dict]) -> str:
         es = [e for r in results if r["row"] == row for e in r["keyframes"]]
         t, rot = np.array([e["translation_cm"] for e in es]), np.array([e["rotation_deg"] for e in es])
         ok = sum(e["translation_cm"] < 2 and e["rotation_deg"] < 10 for e in es)
-        lines.append(f"| {ROWS[row]} | {np.median(t):.2f} | {t.max():.2f} | {np.median(rot):.1f} | {rot.max():.1f} | "
+        lines.append(f"| {ROW_NAMES[row]} | {np.median(t):.2f} | {t.max():.2f} | {np.median(rot):.1f} | {rot.max():.1f} | "
                      f"{np.mean([e['gripper_ok'] for e in es]) * 100:.0f} % | {ok} / {len(es)} |")
     return "\n".join(lines)
 

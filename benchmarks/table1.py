@@ -36,17 +36,12 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from benchmarks.common import (
-    BIN, DEMO_AUGMENTATION_EVERY, REPO_ID, TRAIN_SEED, VALIDATION_DATA, VALIDATION_DEMOS, VALIDATION_SEED,
-    check_demo_drawers, check_trained_with, drawer_table, evaluate, per_drawer, record_demos, run,
+    DEMO_AUGMENTATION_EVERY, REPO_ID, ROWS, TRAIN_SEED, VALIDATION_DATA, VALIDATION_DEMOS, VALIDATION_SEED,
+    check_demo_drawers, check_trained_with, drawer_table, evaluate, per_drawer, record_demos, run, train_command,
     training_recipe, wilson,
 )
 from lerobot_peract3d.cards import PAPER_TABLE_I
 from lerobot_peract3d.schema import CONDITIONS, DRAWER_MODES, EVAL_SEED_OFFSET
-
-ROWS = {  # row name -> (config file, the paper's Table I row)
-    PAPER_TABLE_I[mode][0]: (f"configs/{stem}.json", PAPER_TABLE_I[mode][1])
-    for mode, stem in (("none", "peract_baseline"), ("full", "full_reconstruction"), ("masked", "masked_reconstruction"))
-}
 DEMOS = 10
 SELECTION_CHECKPOINTS = 2  # checkpoints per row scored on the training episodes
 EVAL_SEED = 1000  # lerobot-eval's --seed: episode i of a cell has seed EVAL_SEED_OFFSET + EVAL_SEED + i
@@ -120,11 +115,9 @@ class Run:
         if not (train_dir / "checkpoints" / f"{steps:06d}").is_dir():
             if train_dir.exists():
                 raise RuntimeError(f"{train_dir} holds an unfinished run: remove it or resume it with lerobot-train")
-            run([str(BIN / "lerobot-train"), f"--config_path={config_path}", f"--dataset.root={self.args.data}",
-                 f"--dataset.repo_id={REPO_ID}", f"--steps={steps}",
-                 f"--save_freq={max(5, steps // SELECTION_CHECKPOINTS)}", f"--output_dir={train_dir}"]
-                + [f"--policy.{a}" for a in self.args.train_arg], train_dir.with_suffix(".log"), self.threads,
-                self.slots)
+            run(train_command(config_path, self.args.data, train_dir, steps,
+                              save_freq=max(5, steps // SELECTION_CHECKPOINTS), policy_args=self.args.train_arg),
+                train_dir.with_suffix(".log"), self.threads, self.slots)
         check_trained_with(train_dir / "checkpoints" / f"{steps:06d}", self.recipes[row])
         return train_dir, steps
 
@@ -168,7 +161,7 @@ class Run:
 
     def evaluate_cells(self, row: str, checkpoint: Path) -> tuple[dict, dict]:
         """Table I's cells of one row: success per condition on the evaluation seeds, with Wilson intervals."""
-        stem, paper = Path(ROWS[row][0]).stem, ROWS[row][1]
+        stem, paper = Path(ROWS[row][0]).stem, PAPER_TABLE_I[ROWS[row][1]][1]
         with ThreadPoolExecutor(len(self.args.conditions)) as pool:
             runs = {c: pool.submit(self.evaluate, checkpoint / "pretrained_model", c, self.eval_episodes,
                                    self.out / stem / f"eval_{c}", seed=EVAL_SEED) for c in self.args.conditions}

@@ -59,13 +59,13 @@ def test_reading_follows_the_rule():
 
     assert read({"PerAct": [7, 7], "w/ Full Reconstruction": [7, 7, 7], "w/ Masked Reconstruction": [7, 7, 7]}) \
         == {"status": "partial", "rows": {}}
-    assert read({r: [10, 10, 10] for r in ablation.MODES})["status"] == "saturated"
+    assert read({r: [10, 10, 10] for r in ablation.ROWS})["status"] == "saturated"
     res = read({"PerAct": [5, 5, 5], "w/ Full Reconstruction": [5, 5, 5], "w/ Masked Reconstruction": [8, 8, 8]})
     assert res == {"status": "read", "rows": {"w/ Full Reconstruction": "no difference we can detect",
                                               "w/ Masked Reconstruction": "helps"}}
     res = read({"PerAct": [8, 8, 8], "w/ Full Reconstruction": [2, 2, 2], "w/ Masked Reconstruction": [8, 7, 9]})
     assert res["rows"] == {"w/ Full Reconstruction": "hurts", "w/ Masked Reconstruction": "no difference we can detect"}
-    summary = {"paper": ablation.summarize([cell("paper", r, 1000, 7) for r in ablation.MODES], conditions)["paper"]}
+    summary = {"paper": ablation.summarize([cell("paper", r, 1000, 7) for r in ablation.ROWS], conditions)["paper"]}
     assert "by the rule: partial" in ablation.markdown([], summary, conditions, 10)
 
 
@@ -84,16 +84,38 @@ def test_finished_cells_hold_this_budget_and_these_episodes(tmp_path):
     write("full_reconstruction", {**cell("paper", "w/ Full Reconstruction", 1000, 7), "steps": 10})
     short = cell("paper", "w/ Masked Reconstruction", 1000, 7, episodes=5)
     write("masked_reconstruction", short)
-    args = argparse.Namespace(out=tmp_path, budget=1.0, episodes=10, conditions=list(CONDITIONS))
-    found = [(c["setting"], c["row"]) for c in ablation.finished_cells(args) if c["setting"] == "paper"]
+    args = argparse.Namespace(out=tmp_path, budget=1.0, episodes=10, conditions=list(CONDITIONS), reuse=None)
+    found = [(c["setting"], c["row"]) for c in ablation.finished_cells(args, []) if c["setting"] == "paper"]
     assert found == [("paper", "PerAct")]
-    reusable = [row for row in ablation.MODES
-                if ablation.reusable_cell(ablation.Cell("paper", row, 1000), args) is not None]
+    reusable = [row for row in ablation.ROWS
+                if ablation.reusable_cell(ablation.Cell("paper", row, 1000), args, []) is not None]
     assert reusable == ["PerAct"]
-    assert ablation.reusable_cell(ablation.Cell("paper", "PerAct", 1001), args) is None
+    assert ablation.reusable_cell(ablation.Cell("paper", "PerAct", 1001), args, []) is None
     args.budget, args.episodes = 0.004, 5
     assert not ablation.is_finished_as_asked(cell("paper", "PerAct", 1000, 7), args)
     assert ablation.is_finished_as_asked({**short, "steps": 10}, args)
+
+
+def test_an_earlier_reports_cells_are_reused_only_as_that_report_ran_them(tmp_path):
+    """--reuse: a finished cell of an earlier report counts when --out lacks it, cut to the episodes asked for;
+    a report whose setting ran another recipe is refused."""
+    import argparse
+    import json
+
+    reported = [cell("recipe", "PerAct", 1000, 7, episodes=20), cell("recipe", "PerAct", 1001, 7, episodes=5)]
+    report = {"validation_seed": ablation.VALIDATION_SEED, "cells": reported,
+              "settings": {"recipe": json.loads(json.dumps(ablation.SETTINGS["recipe"].__dict__))}}
+    path = tmp_path / "report.json"
+    path.write_text(json.dumps(report))
+    args = argparse.Namespace(out=tmp_path / "out", budget=1.0, episodes=10, conditions=list(CONDITIONS), reuse=path)
+    taken = ablation.reported_cells(args)
+    assert [(c["seed"], len(c["successes"]["open_drawer"])) for c in taken] == [(1000, 10)]  # 1001 ran 5 episodes
+    assert ablation.reusable_cell(ablation.Cell("recipe", "PerAct", 1000), args, taken) == taken[0]
+    assert [c["seed"] for c in ablation.finished_cells(args, taken)] == [1000]
+    report["settings"]["recipe"]["steps"] = 3000
+    path.write_text(json.dumps(report))
+    with pytest.raises(RuntimeError, match="ran setting 'recipe' as"):
+        ablation.reported_cells(args)
 
 
 def test_eta_counts_the_cells_left_jobs_at_a_time():

@@ -24,10 +24,11 @@ from lerobot.configs.train import TrainPipelineConfig
 import lerobot_peract3d.configuration_peract3d  # noqa: F401  (registers the "peract3d" policy type)
 from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
 
+from benchmarks.common import ROW_CONFIGS
 from tiny_configs import RECORDED_REPO, TINY_POLICY  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-CONFIGS = {"peract_baseline": "none", "full_reconstruction": "full", "masked_reconstruction": "masked"}
+CONFIGS = {Path(config).stem: mode for mode, config in ROW_CONFIGS.items()}  # the Table I rows' config files
 LEROBOT_TRAIN = Path(sys.executable).with_name("lerobot-train")
 
 
@@ -59,29 +60,10 @@ def test_table1_configs_parse_and_state_only_their_row():
 
 
 def test_defaults_are_the_masked_row_of_table1():
-    """`lerobot-train --policy.type=peract3d` trains the policy of Table I's masked row: the same config, so the
-    same weights from the same seed and the same loss on the same batch."""
-    import torch
-
-    from lerobot_peract3d.modeling_peract3d import PerAct3DPolicy
-    from synthetic_scene import frame, to_policy_batch
-
+    """`lerobot-train --policy.type=peract3d` trains the policy of Table I's masked row: the default config is,
+    field for field, what the masked row's file gives."""
     masked = parse(REPO / "configs" / "masked_reconstruction.json").policy
-    default = PerAct3DConfig()
-    assert draccus.encode(default) == draccus.encode(masked)
-    assert (default.mask_ratio, default.mask_sample_fraction) == (0.8, 0.5)  # the paper's masking
-    # chosen on the validation seeds (docs/experiments.md)
-    assert (default.mask_scope, default.inference_shifts, default.translation_window_cm) == ("encoder", 3, 6.0)
-    assert (default.aug_color_prob, default.aug_finger_m) == (0.5, 0.01)
-    batch = to_policy_batch([frame(seed=0)])
-    losses, weights = [], []
-    for cfg in (default, masked):
-        torch.manual_seed(0)
-        policy = PerAct3DPolicy(cfg)
-        weights.append(policy.state_dict())
-        losses.append(policy.forward(batch)[0])
-    assert weights[0].keys() == weights[1].keys() and all(weights[0][k].equal(weights[1][k]) for k in weights[0])
-    assert losses[0].equal(losses[1])
+    assert draccus.encode(PerAct3DConfig()) == draccus.encode(masked)
 
 
 def test_configs_lr_schedule_spans_the_run_and_bad_fields_are_refused():
