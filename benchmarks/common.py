@@ -180,7 +180,7 @@ def check_trained_with(checkpoint: Path, recipe) -> None:
 def check_demo_drawers(data: Path, drawer: str) -> None:
     """The recorded demos' drawers must be the ones `--drawer` gives their seeds: a dataset recorded another way
     would train every row on other demos than the command says."""
-    from conversion.reader import recorded_drawers
+    from conversion.dataset_format import recorded_drawers
     from lerobot_peract3d.sim.drawer.world import draw_episode
 
     other = {s: d for s, d in recorded_drawers(data).items() if d != draw_episode(s, drawer=drawer).drawer}

@@ -95,7 +95,7 @@ class Run:
     def prepare_data(self) -> None:
         """The 10 training demos (recorded unless there, checked for the frames and drawers the command says) and
         the validation demos."""
-        from conversion.reader import frame_selection, recorded_seeds
+        from conversion.dataset_format import frame_selection, recorded_seeds
 
         args = self.args
         record_demos(args.data, REPO_ID, TRAIN_SEED, DEMOS, args.drawer, args.frames, self.out / "record.log")

@@ -89,7 +89,8 @@ def main(argv=None) -> int:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from conversion.reader import SchemaError, dataset_metadata, open_dataset
+    from conversion.dataset_format import SchemaError, dataset_metadata
+    from conversion.reader import open_dataset
 
     info_path = args.root / "meta" / "info.json"
     if not info_path.is_file():

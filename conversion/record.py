@@ -147,7 +147,7 @@ def record(args: argparse.Namespace) -> dict:
 
 def recorded_seeds(root: Path, groups: dict[str, dict[str, int]]) -> dict[str, list[int]]:
     """Group -> the seeds of its episodes in the dataset (a group's labels select its rows)."""
-    from conversion.reader import episode_labels
+    from conversion.dataset_format import episode_labels
 
     keys = sorted({schema.EPISODE_SEED_KEY, *(k for labels in groups.values() for k in labels)})
     done: dict[str, set[int]] = {name: set() for name in groups}

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from conversion.reader import dataset_cameras, episode_labels
+from conversion.dataset_format import dataset_cameras, episode_labels
 from conversion.rlbench_format import (
     CAMERAS, FPS, PERACT_CAMERAS, PERACT_SCENE_BOUNDS, RLBenchEpisode, RLBenchFormatError, find_episodes,
     load_episode,

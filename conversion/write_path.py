@@ -30,6 +30,9 @@ from pathlib import Path
 
 import numpy as np
 
+from conversion.dataset_format import (
+    SchemaError, check_schema, dataset_cameras, dataset_metadata, dataset_problems, write_dataset_metadata,
+)
 from lerobot_peract3d import schema
 from lerobot_peract3d.keyframes import next_keyframe_index, replay_frames
 
@@ -343,8 +346,6 @@ class ResumeError(TargetError):
 def check_resumable(spec: DatasetSpec) -> None:
     """--resume's checks, after recovery: the dataset is of this schema and version, its files agree, and it was
     written with the same source, frames, cameras and bounds as the new episodes (else: the flags to pass)."""
-    from conversion.reader import SchemaError, check_schema, dataset_metadata, dataset_problems
-
     root = spec.root
     if not (root / "meta" / "info.json").is_file():
         raise ResumeError(f"--resume: no LeRobot dataset at {root} (meta/info.json is missing)")
@@ -430,7 +431,7 @@ class DatasetWriter:
         with sigint_deferred():
             n = stage_episode(spec.root, spec.repo_id, self.episodes, rows, features=spec.features, fps=spec.fps,
                               robot_type=spec.robot_type, use_videos=spec.use_videos,
-                              write_metadata=lambda work: _write_metadata(work, spec.metadata))
+                              write_metadata=lambda work: write_dataset_metadata(work, spec.metadata))
             self.episodes += 1
             self.frames += n
         self.seconds["write"] += time.perf_counter() - start
@@ -446,12 +447,6 @@ class DatasetWriter:
             self._stack.close()
 
 
-def _write_metadata(root: Path, meta: dict) -> None:
-    from conversion.reader import write_dataset_metadata
-
-    write_dataset_metadata(root, meta)
-
-
 def add_push_args(ap) -> None:
     """--push-to-hub and --private, as every writer's CLI takes them (see `push`)."""
     ap.add_argument("--push-to-hub", action="store_true", help="push with LeRobot's push_to_hub when done")
@@ -463,7 +458,6 @@ def push(repo_id: str, root: Path, private: bool = False) -> None:
     its dataset card, as the dataset's own metadata describes it (recorded or imported)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from conversion.reader import dataset_cameras, dataset_metadata
     from lerobot_peract3d.cards import dataset_card_kwargs
 
     meta = {**dataset_metadata(root), "image_sizes": dataset_cameras(root)}

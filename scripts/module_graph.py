@@ -4,8 +4,8 @@ cycles, imports that run up the layers, and the longest functions and classes.
     python scripts/module_graph.py [--root DIR] [--top 8]
 
 Layers, lowest first: the policy (lerobot_peract3d/ outside sim/), the worlds (lerobot_peract3d/sim/), the
-writers and readers (conversion/), the benchmarks (benchmarks/), and LeRobot's discovery module on top (it
-registers the policy and the worlds' envs). A module may import its own layer and the ones below; an import of a
+writers and readers (conversion/) beside LeRobot's discovery module (it registers the policy and the worlds'
+envs), the benchmarks (benchmarks/). A module may import its own layer and the ones below; an import of a
 higher layer is reported. Run it on two checkouts to compare a change's structure.
 """
 
@@ -22,7 +22,7 @@ TOP_MODULES = ("lerobot_policy_peract3d",)
 
 def layer(module: str) -> int:
     if module in TOP_MODULES:
-        return 4
+        return 2
     if module.startswith("benchmarks"):
         return 3
     if module.startswith("conversion"):

@@ -211,7 +211,7 @@ def test_offline_by_repo_id_from_hf_lerobot_home(recorded, tmp_path):
 
 
 def test_open_dataset_refuses_a_foreign_dataset(tmp_path):
-    from conversion.reader import SchemaError, check_schema
+    from conversion.dataset_format import SchemaError, check_schema
 
     (tmp_path / "meta").mkdir()
     (tmp_path / "meta" / "info.json").write_text(json.dumps({"features": {}}))
@@ -255,7 +255,8 @@ def test_inspect_logs_the_fused_cloud_and_camera_poses_for_rerun(recorded, tmp_p
     import rerun as rr
 
     from conversion import inspect
-    from conversion.reader import dataset_metadata, open_dataset
+    from conversion.dataset_format import dataset_metadata
+    from conversion.reader import open_dataset
 
     out = tmp_path / "episode.rrd"
     assert inspect.main([str(recorded), "--episode", "0", "--rerun", str(out), "--stride", "40"]) == 0
@@ -293,7 +294,8 @@ def test_resume_refuses_an_inconsistent_dataset_and_overwrites_nothing(recorded,
     open_dataset says the same instead of LeRobot's DatasetGenerationError or a Hub fallback."""
     import shutil
 
-    from conversion.reader import DatasetError, open_dataset
+    from conversion.dataset_format import DatasetError
+    from conversion.reader import open_dataset
 
     root = tmp_path / "ds"
     shutil.copytree(recorded, root)

@@ -113,7 +113,8 @@ def _dump(folder: Path, obj) -> Path:
 
 
 def test_import_writes_the_schema_with_calibration_keyframes_and_labels(episodes, tmp_path):
-    from conversion.reader import check_schema, dataset_metadata, open_dataset
+    from conversion.dataset_format import check_schema, dataset_metadata
+    from conversion.reader import open_dataset
 
     root = tmp_path / "ds"
     assert run_import(episodes, root) == 0

@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 from conversion import rlbench
-from conversion.reader import dataset_problems, open_dataset
+from conversion.dataset_format import dataset_problems
+from conversion.reader import open_dataset
 from conversion.write_path import KILL_AT_ENV, staging_dir
 from lerobot_peract3d import schema
 from rlbench_episode import CAMERAS, write_episode
