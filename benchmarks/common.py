@@ -138,7 +138,7 @@ def drawer_table(results: dict) -> str:
 
 
 FILLED_AT_TRAINING = ("input_features", "output_features")  # policy fields lerobot-train sets from the dataset
-FILLED_FROM_DATASET = ("cameras", "scene_bounds", "depth_unit")  # None in a recipe: the policy reads the dataset's
+FILLED_FROM_DATASET = ("cameras", "scene_bounds", "depth_unit", "instructions")  # None in a recipe: the policy reads the dataset's
 
 
 def training_recipe(config_path: str, data: Path, train_args: list[str]):

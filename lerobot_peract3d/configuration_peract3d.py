@@ -59,6 +59,8 @@ class PerAct3DConfig(PreTrainedConfig):
         depth_unit: the unit depth maps reach the policy in, "m" or "mm"; None: what LeRobot's reader returns for
             the dataset (its `depth_unit` info and `depth_output_unit`), "m" without a dataset. A batch that
             declares its own unit (schema.DEPTH_SCALE_KEY, as the eval env does) overrides it.
+        instructions: the instructions of the dataset the policy was trained on (filled from it; None: unknown).
+            An eval env of another world is named by them in the error its other scene bounds raise.
         voxel_size: voxels per axis of the grid (paper: 100, i.e. 1 cm voxels).
         patch_size: voxels per patch edge (paper: 5, so 20^3 = 8000 patches).
         max_depth_m: depth at or beyond this, metres, is no return (sky, far wall) and is never voxelized.
@@ -129,6 +131,7 @@ class PerAct3DConfig(PreTrainedConfig):
     cameras: list[str] | None = None
     scene_bounds: list[float] | None = None
     depth_unit: str | None = None
+    instructions: list[str] | None = None
     voxel_size: int = 100
     patch_size: int = 5
     max_depth_m: float = schema.MAX_DEPTH_M

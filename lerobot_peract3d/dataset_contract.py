@@ -67,10 +67,20 @@ def check_features(config) -> None:
 
 
 def adopt_dataset(config, dataset_meta) -> None:
-    """Take the scene bounds and the depth unit from a LeRobot dataset's metadata, where not set; a set value
-    that contradicts the dataset's depth unit is refused (its depth would be read 1000x off)."""
+    """Take the scene bounds, the depth unit and the instructions from a LeRobot dataset's metadata, where not set.
+    A set value that contradicts the dataset is refused: other bounds than the dataset records (a checkpoint of
+    another world or workspace: its grid would span another box), another depth unit (read 1000x off)."""
     if config.scene_bounds is None:
         config.scene_bounds = dataset_scene_bounds(dataset_meta.features)
+    elif recorded_scene_bounds(dataset_meta.features) not in (None, list(config.scene_bounds)):
+        raise DatasetContractError(
+            f"scene_bounds={list(config.scene_bounds)} (from --policy.scene_bounds or a checkpoint's config), but the "
+            f"dataset records {recorded_scene_bounds(dataset_meta.features)}: a policy of another world or workspace "
+            f"would voxelize the wrong box. Drop --policy.scene_bounds, or record or import the dataset with the "
+            f"bounds you want (its instructions: {sorted(dataset_instructions(dataset_meta))[:5]}; the policy's: "
+            f"{(config.instructions or [])[:5]})")
+    if config.instructions is None:
+        config.instructions = dataset_instructions(dataset_meta)
     unit = reader_depth_unit(dataset_meta, [schema.depth_key(cam) for cam in config.resolved_cameras()])
     if config.depth_unit is not None and config.depth_unit != unit:
         raise ValueError(f"depth_unit={config.depth_unit!r} (from --policy.depth_unit or a checkpoint's config), "
@@ -94,6 +104,20 @@ def dataset_scene_bounds(features: dict) -> list[float]:
         return schema.check_scene_bounds(bounds, f"features[{schema.ACTION_KEY!r}]['info'][{schema.SCENE_BOUNDS_INFO!r}]")
     except ValueError as e:
         raise DatasetContractError(str(e)) from None
+
+
+def recorded_scene_bounds(features: dict) -> list[float] | None:
+    """The dataset's scene bounds, or None where it records none."""
+    try:
+        return dataset_scene_bounds(features)
+    except DatasetContractError:
+        return None
+
+
+def dataset_instructions(dataset_meta) -> list[str]:
+    """The dataset's instructions (LeRobot's tasks), sorted."""
+    tasks = getattr(dataset_meta, "tasks", None)
+    return sorted(str(t) for t in tasks.index) if tasks is not None else []
 
 
 def _recorder_schema_version(features: dict) -> int | None:

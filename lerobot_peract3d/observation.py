@@ -44,6 +44,7 @@ def batch_to_points(batch: dict, cfg: PerAct3DConfig, device: torch.device | str
     Cameras of one image size are back-projected in one batched call. Raises, naming the key or camera, on
     anything unusable. `cfg.cameras` None fuses every camera the batch has RGB, depth and calibration for."""
     cameras = _required_cameras(batch, cfg)
+    _check_scene_bounds(batch, cfg)
     metres_per_unit = _depth_scale(batch, cfg, device)  # (B or 1, 1, 1, 1)
     views = {cam: _camera_view(batch, cam, metres_per_unit, device) for cam in cameras}
     sizes = {cam: v.rgb.shape[0] for cam, v in views.items()}
@@ -76,6 +77,22 @@ def _required_cameras(batch: dict, cfg: PerAct3DConfig) -> list[str]:
         if key not in batch:
             raise KeyError(f"batch is missing {key!r} (peract3d reads {required})")
     return list(cameras)
+
+
+def _check_scene_bounds(batch: dict, cfg: PerAct3DConfig) -> None:
+    """An env that declares its world's workspace (schema.SCENE_BOUNDS_KEY) must be the policy's: another world's
+    scene in this grid would be a wrong answer, not an error."""
+    if schema.SCENE_BOUNDS_KEY not in batch:
+        return
+    declared = torch.as_tensor(batch[schema.SCENE_BOUNDS_KEY], dtype=torch.float64).reshape(-1, 6)
+    mine = torch.tensor(cfg.scene_bounds, dtype=torch.float64)
+    if not torch.allclose(declared, mine.expand_as(declared), atol=1e-6, rtol=0):
+        tasks = batch.get("task")
+        raise ValueError(
+            f"the env's world spans scene bounds {declared[0].tolist()} ({schema.SCENE_BOUNDS_KEY}), the policy was "
+            f"trained on {list(cfg.scene_bounds)}: a policy of another world (its instructions: "
+            f"{(cfg.instructions or ['unknown'])[:5]}; the env's: {tasks if isinstance(tasks, str) else list(tasks or [])[:1]}). "
+            f"Evaluate it in the world it was trained in")
 
 
 def _camera_view(batch: dict, cam: str, metres_per_unit: Tensor, dev) -> _CameraView:

@@ -111,14 +111,24 @@ SCHEMA_VERSION = 3
 READABLE_SCHEMA_VERSIONS = (1, 2, 3)
 FEATURES_SINCE = {SIM_TIME_KEY: 2}  # features a dataset of an older version lacks
 
-# Where a dataset's episodes come from: our robosuite recorder, or PerAct's / RLBench's stored demos
+# Where a dataset's episodes come from: our recorder in the drawer world or in LIBERO, or PerAct's / RLBench's
+# stored demos
 SOURCE_ROBOSUITE = "robosuite_drawer"
+SOURCE_LIBERO = "libero"
 SOURCE_RLBENCH = "rlbench"
-SOURCES = (SOURCE_ROBOSUITE, SOURCE_RLBENCH)
+SOURCES = (SOURCE_ROBOSUITE, SOURCE_LIBERO, SOURCE_RLBENCH)
+SIMULATED_SOURCES = (SOURCE_ROBOSUITE, SOURCE_LIBERO)  # their frames carry the controller command and sim time
 # per-frame labels of an imported RLBench episode: its episode folder's number and its variation
 EPISODE_SOURCE_INDEX_KEY = "episode.source_index"
 EPISODE_VARIATION_KEY = "episode.variation"
 RLBENCH_LABEL_KEYS = (EPISODE_SOURCE_INDEX_KEY, EPISODE_VARIATION_KEY)
+# per-frame labels of a LIBERO episode: the seed of its placement and its task's index in the suite
+EPISODE_TASK_KEY = "episode.task_index"
+LIBERO_LABEL_KEYS = (EPISODE_SEED_KEY, EPISODE_TASK_KEY)
+LABEL_KEYS = {SOURCE_ROBOSUITE: EPISODE_LABEL_KEYS, SOURCE_LIBERO: LIBERO_LABEL_KEYS, SOURCE_RLBENCH: RLBENCH_LABEL_KEYS}
+# An eval env may declare its world's workspace in the batch ((B, 6) or (6,)): a policy whose scene bounds differ
+# (trained in another world) refuses it rather than voxelize the wrong box
+SCENE_BOUNDS_KEY = "observation.scene_bounds"
 
 # Depth units LeRobot knows (its `depth_unit` feature info and `depth_output_unit` reader option)
 DEPTH_UNITS: dict[str, float] = {"m": 1.0, "mm": 1e-3}  # metres per unit
@@ -216,14 +226,11 @@ def dataset_features(use_videos: bool = False, frames: str = "all", every: int |
     feats[IS_KEYFRAME_KEY] = {"dtype": "int64", "shape": (1,), "names": None,
                               "info": {"frames": frames, "every": every if frames != "all" else None}}
     feats[NEXT_KEYFRAME_KEY] = {"dtype": "int64", "shape": (1,), "names": None}
-    if source == SOURCE_ROBOSUITE:
+    if source in SIMULATED_SOURCES:
         feats[SIM_TIME_KEY] = {"dtype": "float32", "shape": (1,), "names": None,
                                "info": {"unit": "s", "meaning": "simulation time of the frame (frame index / fps); "
                                         "timestamps count stored rows, which --frames keyframes thins"}}
         feats[CONTROLLER_KEY] = {"dtype": "float32", "shape": (len(CONTROLLER_NAMES),), "names": list(CONTROLLER_NAMES)}
-        label_keys = EPISODE_LABEL_KEYS
-    else:
-        label_keys = RLBENCH_LABEL_KEYS
-    for key in label_keys:
+    for key in LABEL_KEYS[source]:
         feats[key] = {"dtype": "int64", "shape": (1,), "names": None}
     return feats

@@ -104,6 +104,11 @@ def test_undeclared_unit_or_bounds_is_refused_with_the_fix(rig_dataset, tmp_path
     cfg = PerAct3DConfig(**TINY_POLICY, scene_bounds=list(BOUNDS))
     make_policy(cfg, ds_meta=LeRobotDataset("local/two_cameras", root=root, depth_output_unit="m").meta)
     assert cfg.scene_bounds == list(BOUNDS)
+    # but bounds other than those a dataset records (a checkpoint of another world, say) are refused
+    other = [b + 0.5 for b in BOUNDS]
+    with pytest.raises(DatasetContractError, match=r"scene_bounds=\[.*but the dataset records .*another world"):
+        make_policy(PerAct3DConfig(**TINY_POLICY, scene_bounds=other),
+                    ds_meta=LeRobotDataset("local/two_cameras", root=rig_dataset, depth_output_unit="m").meta)
 
 
 @pytest.mark.slow

@@ -285,6 +285,13 @@ def test_unusable_observations_are_refused(dataset):
     empty = {key: (v[:0] if isinstance(v, (torch.Tensor, list)) else v) for key, v in good.items()}
     with pytest.raises(ValueError, match="batch size 0"):
         policy.select_action(empty)
+    # an env of another world declares its own scene bounds: refused, naming both and the policy's instructions
+    here = torch.tensor([cfg.scene_bounds] * 2)
+    assert torch.isfinite(policy.select_action({**good, schema.SCENE_BOUNDS_KEY: here})).all()
+    elsewhere = here + torch.tensor([0.1, 0.0, 0.0, 0.1, 0.0, 0.0])
+    with pytest.raises(ValueError, match=r"the env's world spans scene bounds \[.*, the policy was trained on "
+                                         r".*another world \(its instructions: \['open the"):
+        policy.select_action({**good, schema.SCENE_BOUNDS_KEY: elsewhere})
     # training refuses the same observations (a NaN loss would otherwise poison the weights)
     policy.train()
     with pytest.raises(ValueError, match="observation.state holds non-finite"):

@@ -56,11 +56,13 @@ def execute_keyframe(world: World, action, gripper_open: bool, on_step: StepHook
 
 def observation_space(cameras, image_size: tuple[int, int]) -> gym.spaces.Dict:
     """The env's observation: RGB under `pixels`, depth and calibration under their own top-level keys (as
-    LeRobot's preprocess_observation turns them into the dataset's feature keys), the state as `agent_pos`."""
+    LeRobot's preprocess_observation turns them into the dataset's feature keys), the state as `agent_pos`, and
+    the world's scene bounds (a policy of another world refuses them)."""
     h, w = image_size
     spaces = {
         "pixels": gym.spaces.Dict({cam: gym.spaces.Box(0, 255, (h, w, 3), np.uint8) for cam in cameras}),
         "agent_pos": gym.spaces.Box(-np.inf, np.inf, (schema.STATE_DIM,), np.float32),
+        schema.env_obs_key(schema.SCENE_BOUNDS_KEY): gym.spaces.Box(-np.inf, np.inf, (6,), np.float32),
     }
     for cam in cameras:
         spaces[schema.env_obs_key(schema.depth_key(cam))] = gym.spaces.Box(0, np.inf, (h, w, 1), np.float32)
@@ -105,7 +107,8 @@ class KeyframeEnv(gym.Env):
     def _observation(self) -> dict:
         frames = self.world.render_frames()
         obs = {"pixels": {cam: f.rgb for cam, f in frames.items()},
-               "agent_pos": state_vector(self.world, float(self._gripper_open), self._steps)}
+               "agent_pos": state_vector(self.world, float(self._gripper_open), self._steps),
+               schema.env_obs_key(schema.SCENE_BOUNDS_KEY): np.asarray(self.world.scene_bounds, np.float32)}
         for cam, f in frames.items():
             obs[schema.env_obs_key(schema.depth_key(cam))] = f.depth
             obs[schema.env_obs_key(schema.intrinsics_key(cam))] = f.intrinsics.reshape(9)
