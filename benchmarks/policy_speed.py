@@ -47,7 +47,6 @@ def _batches(args, n_batches: int):
     import torch
 
     from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
-    from lerobot_peract3d.dataset_contract import resolve_config
 
     if args.dataset is None:
         sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the tests' synthetic scene
@@ -94,7 +93,6 @@ def _ours(args, queue) -> None:
 
     torch.set_num_threads(args.threads)
     from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
-    from lerobot_peract3d.dataset_contract import resolve_config
     from lerobot_peract3d.modeling_peract3d import PerAct3DPolicy
     from lerobot_peract3d.observation import batch_to_points
 

@@ -33,7 +33,8 @@ from lerobot_peract3d import schema
 
 MAX_ATTEMPTS_PER_EPISODE = 5
 # --world -> the world's recording (sim.recording.WorldRecording), imported only when asked for
-WORLDS = {"drawer": "lerobot_peract3d.sim.drawer.recording:DrawerRecording"}
+WORLDS = {"drawer": "lerobot_peract3d.sim.drawer.recording:DrawerRecording",
+          "libero": "lerobot_peract3d.sim.libero.recording:LiberoRecording"}
 
 
 class RecordError(TargetError):

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from conversion.safe_pickle import load_restricted
+from lerobot_peract3d.safe_pickle import load_restricted
 
 CAMERAS: tuple[str, ...] = ("front", "left_shoulder", "right_shoulder", "wrist", "overhead")
 PERACT_CAMERAS: tuple[str, ...] = ("front", "left_shoulder", "right_shoulder", "wrist")  # what PerAct fuses

@@ -11,7 +11,6 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from lerobot_peract3d import schema
 from lerobot_peract3d.action_codec import ActionCodec
 from lerobot_peract3d.network import NetworkOutput
 from lerobot_peract3d.voxelizer import patch_major_to_ijk

@@ -39,16 +39,21 @@ if [ ! -x .venv/bin/python ]; then
   "$py" -m venv .venv
 fi
 
-# 3. The stack: the policy, the simulator extra and the test tools. pip cannot resolve lerobot 0.6.1 with
-#    robosuite 1.5.2 (mink pins numpy<2), so uv installs everything with numpy overridden to the range lerobot needs.
+# 3. The stack: the policy, the simulator and LIBERO extras (LIBERO's assets are five ~71 MB wheels) and the test
+#    tools. pip cannot resolve lerobot 0.6.1 with robosuite 1.5.2 (mink pins numpy<2), so uv installs everything
+#    with numpy overridden to the range lerobot needs.
 stamp=.venv/.peract3d-installed
 want=$(cat pyproject.toml overrides.txt | sha256sum | cut -d' ' -f1)
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   .venv/bin/python -m pip install -q --disable-pip-version-check "uv>=0.5"
-  .venv/bin/python -m uv pip install --python .venv/bin/python --override overrides.txt -e ".[sim,test]"
+  .venv/bin/python -m uv pip install --python .venv/bin/python --override overrides.txt -e ".[sim,libero,test]"
   echo "$want" > "$stamp"
 fi
 
 # 4. Prime robosuite's numba cache with one world step, so no later process renders with a cold cache.
 export MUJOCO_GL="${MUJOCO_GL:-egl}"
 .venv/bin/python -m lerobot_peract3d.sim.prime
+
+# 5. Point LIBERO at its assets (a config folder of ours; $PERACT3D_LIBERO_ASSETS picks another assets folder) and
+#    check its fixed initial states load through the allow-list unpickler.
+.venv/bin/python -m lerobot_peract3d.sim.libero.init_states

@@ -21,7 +21,7 @@ from conversion.rlbench_format import (
     PERACT_CAMERAS, PERACT_SCENE_BOUNDS, RLBenchFormatError, decode_depth, find_episodes, load_episode,
     opencv_calibration,
 )
-from conversion.safe_pickle import RefusedGlobalError, load_restricted
+from lerobot_peract3d.safe_pickle import RefusedGlobalError, load_restricted
 from lerobot_peract3d import schema
 from lerobot_peract3d.geometry import depth_to_world_points
 from rlbench_episode import CAMERAS, FAR, NEAR, NUM_FRAMES, pack_depth, write_episode

@@ -38,7 +38,8 @@ def parse(path: Path, args=()) -> TrainPipelineConfig:
 
 
 def test_table1_configs_parse_and_state_only_their_row():
-    assert sorted(p.stem for p in (REPO / "configs").glob("*.json")) == sorted([*CONFIGS, "rlbench_open_drawer"])
+    assert sorted(p.stem for p in (REPO / "configs").glob("*.json")) == sorted([*CONFIGS, "rlbench_open_drawer",
+                                                                               "libero_goal"])
     cfgs = {name: parse(REPO / "configs" / f"{name}.json") for name in CONFIGS}
     for name, cfg in cfgs.items():
         assert isinstance(cfg.policy, PerAct3DConfig)
@@ -163,3 +164,18 @@ def test_resume_continues_a_run_exactly(recorded_dataset, tmp_path):
     ob = load_file(b / "training_state" / "optimizer_state.safetensors")
     for k in oa:
         assert oa[k].equal(ob[k]), k
+
+
+def test_libero_config_is_the_masked_recipe_over_its_own_run_and_the_benchmark_reads_it():
+    """configs/libero_goal.json: the masked row with the cosine decay spanning its run, on the LIBERO dataset that
+    benchmarks.libero records (its demos a task named in the folder), checkpoints the rule compares."""
+    from benchmarks import libero
+
+    cfg = parse(REPO / "configs" / "libero_goal.json")
+    cfg.validate()
+    default = draccus.encode(PerAct3DConfig())
+    changed = {k for k, v in draccus.encode(cfg.policy).items() if v != default[k]}
+    assert changed == {"scheduler_decay_steps"} and cfg.policy.scheduler_decay_steps == cfg.steps
+    assert cfg.steps % cfg.save_freq == 0 and cfg.policy.reconstruction == "masked"
+    args = libero.parse_args([])
+    assert (args.steps, args.data) == (cfg.steps, Path(cfg.dataset.root)) and args.demos in (10, 25)

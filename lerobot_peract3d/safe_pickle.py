@@ -7,6 +7,7 @@ and raises `RefusedGlobalError`, naming the file and the global, for the rest, b
 
 from __future__ import annotations
 
+import io
 import pickle
 from pathlib import Path
 
@@ -30,13 +31,17 @@ class _AllowListUnpickler(pickle.Unpickler):
                 f"else is resolved)") from None
 
 
+def loads_restricted(data: bytes, allowed: dict[tuple[str, str], object], source: str):
+    """The object pickled in `data`, resolving only the `allowed` globals; `source` names it in errors."""
+    try:
+        return _AllowListUnpickler(io.BytesIO(data), allowed, source).load()
+    except RefusedGlobalError:
+        raise
+    except (pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError, IndexError) as e:
+        raise pickle.UnpicklingError(f"{source}: not a readable pickle ({type(e).__name__}: {e})") from None
+
+
 def load_restricted(path: Path, allowed: dict[tuple[str, str], object]):
-    """The object pickled in `path`, resolving only the `allowed` globals."""
+    """The object pickled in the file `path`, resolving only the `allowed` globals."""
     path = Path(path)
-    with open(path, "rb") as f:
-        try:
-            return _AllowListUnpickler(f, allowed, str(path)).load()
-        except RefusedGlobalError:
-            raise
-        except (pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError, IndexError) as e:
-            raise pickle.UnpicklingError(f"{path}: not a readable pickle ({type(e).__name__}: {e})") from None
+    return loads_restricted(path.read_bytes(), allowed, str(path))

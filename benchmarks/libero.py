@@ -1,0 +1,305 @@
+"""LIBERO-Goal in the benchmark's protocol: record, train the PerAct and masked rows, evaluate on LIBERO's fixed
+initial states, and set the published figures beside them.
+
+    python -m benchmarks.libero                                    # the whole run (resumes finished steps)
+    python -m benchmarks.libero --validate --first-seed 1000 --episodes 5   # fresh placements: choosing on these
+    python -m benchmarks.libero --report-only                      # the report of what finished
+
+1. records `--demos` expert demos a task of all ten tasks with `conversion.record --world libero` (placement seeds
+   from 0, PerAct's replay: keyframes and every 10th frame), unless the dataset is there;
+2. trains each row (`--rows`, PerAct = reconstruction none, masked) at each training seed (`--seeds`) with
+   `configs/libero_goal.json` and stock `lerobot-train`, one thread each, `--jobs` steps at a time;
+3. evaluates every checkpoint with `lerobot-eval --env.type=libero_rgbd --env.task=libero_goal`: every task from
+   the benchmark's fixed initial states 0..49 in order (`--eval.n_episodes=50`, LIBERO's protocol: 10 settling
+   steps, LIBERO's own success, 300 control steps), each episode logged (control steps, the step of its success);
+   with `--validate`, on fresh placements from `--first-seed` instead (never the fixed states: the validation
+   measure designs are chosen on), into another folder and report;
+4. writes the report (`--report` .json / .md / .png): success per task and row with Wilson 95% intervals, each
+   seed and their mean, the control steps used, successes after the limit (failures in the headline figure),
+   training and evaluation time, and the published LIBERO-Goal figures beside them.
+Every step is a real CLI run; a finished one is reused (a training must hold the run's recipe and data).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.common import ROW_NAMES, check_trained_with, run, train_command, training_recipe, wilson
+from lerobot_peract3d import schema
+
+CONFIG = "configs/libero_goal.json"
+SUITE = "libero_goal"
+REPO_ID = "local/libero_goal"
+DEMO_SEED = 0  # training placements: seeds from 0 per task
+VALIDATION_SEED = 1000  # validation placements: seeds from 1000 per task, never the benchmark's fixed states
+ROW_MODES = {"PerAct": "none", "masked": "masked"}
+# Published LIBERO-Goal success (%), with their sources; all use LIBERO's 50 human demos a task, per-step actions
+# and robosuite 1.4
+PUBLISHED = {
+    "Diffusion Policy": (68.3, "OpenVLA's fine-tuning table"),
+    "Octo": (84.6, "OpenVLA's fine-tuning table"),
+    "OpenVLA": (79.2, "OpenVLA's fine-tuning table"),
+    "pi0-FAST": (88.6, "openpi's LIBERO example"),
+    "pi0": (95.8, "openpi's LIBERO example"),
+    "pi0.5": (98.0, "LeRobot's LIBERO docs"),
+}
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.libero", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--demos", type=int, default=None, help="expert demos a task (default: the config's dataset's)")
+    ap.add_argument("--steps", type=int, default=None, help="training steps (default: the config's)")
+    ap.add_argument("--rows", nargs="+", default=list(ROW_MODES), choices=list(ROW_MODES))
+    ap.add_argument("--seeds", nargs="+", type=int, default=[1000, 1001], help="training seeds")
+    ap.add_argument("--episodes", type=int, default=50, help="episodes a task (the benchmark: 50 initial states)")
+    ap.add_argument("--validate", action="store_true",
+                    help="evaluate on fresh placements from --first-seed (validation), not the fixed initial states")
+    ap.add_argument("--first-seed", type=int, default=VALIDATION_SEED, help="with --validate: the first placement seed")
+    ap.add_argument("--checkpoint-steps", nargs="+", type=int, default=None,
+                    help="with --validate: evaluate these saved steps of each training too (default: the last)")
+    ap.add_argument("--jobs", type=int, default=2, help="steps at once, one thread each")
+    ap.add_argument("--out", type=Path, default=Path("outputs/libero"))
+    ap.add_argument("--report", type=Path, default=None,
+                    help="path stem of the report (default docs/results/libero_goal, _validation with --validate)")
+    ap.add_argument("--report-only", action="store_true", help="rewrite the report from what finished; run nothing")
+    args = ap.parse_args(argv)
+    recipe = json.loads(Path(CONFIG).read_text())
+    args.steps = args.steps or recipe["steps"]
+    args.data = Path(recipe["dataset"]["root"]) if args.demos is None else Path(f"data/libero_goal_{args.demos}demos")
+    args.demos = args.demos or recipe_demos(args.data)
+    if args.report is None:
+        args.report = Path("docs/results/libero_goal" + ("_validation" if args.validate else ""))
+    if args.validate and not VALIDATION_SEED <= args.first_seed < schema.EVAL_SEED_OFFSET:
+        ap.error(f"--first-seed {args.first_seed}: validation placements are seeds in [{VALIDATION_SEED}, "
+                 f"{schema.EVAL_SEED_OFFSET})")
+    return args
+
+
+def recipe_demos(data: Path) -> int:
+    """The demos a task of the config's dataset, from its folder name (data/libero_goal_<N>demos)."""
+    name = data.name
+    if not (name.startswith("libero_goal_") and name.endswith("demos")):
+        raise SystemExit(f"{CONFIG}'s dataset {data} is not named libero_goal_<N>demos: pass --demos")
+    return int(name[len("libero_goal_"):-len("demos")])
+
+
+def record(args: argparse.Namespace) -> float:
+    """The training demos, unless recorded; returns the seconds it took (0 when reused)."""
+    if (args.data / "meta" / "info.json").is_file():
+        return 0.0
+    start = time.perf_counter()
+    run([sys.executable, "-m", "conversion.record", "--world", "libero", "--suite", SUITE, "--task", "all",
+         "--repo-id", REPO_ID, "--root", str(args.data), "--episodes", str(args.demos), "--seed", str(DEMO_SEED),
+         "--frames", "keyframes", "--every", "10"], args.out / f"record_{args.demos}demos.log", threads=1)
+    return time.perf_counter() - start
+
+
+def cell_folder(args: argparse.Namespace, row: str, seed: int) -> Path:
+    return args.out / f"{args.demos}demos_{args.steps}steps" / row / f"seed{seed}"
+
+
+def train(args: argparse.Namespace, row: str, seed: int, slots: threading.Semaphore) -> dict:
+    """One row's training at one seed (reused when finished with this recipe); its folder and seconds."""
+    folder = cell_folder(args, row, seed)
+    train_dir = folder / "train"
+    last = train_dir / "checkpoints" / f"{args.steps:06d}"
+    policy_args = [f"reconstruction={ROW_MODES[row]}", f"scheduler_decay_steps={args.steps}"]
+    seconds_file = folder / "train_seconds.json"
+    if not last.is_dir():
+        if train_dir.exists():
+            raise RuntimeError(f"{train_dir} holds an unfinished run: remove it or resume it with lerobot-train")
+        start = time.perf_counter()
+        save = min(args.checkpoint_steps or [args.steps])
+        run(train_command(CONFIG, args.data, train_dir, args.steps, repo_id=REPO_ID, seed=seed,
+                          save_freq=save if args.steps % save == 0 else args.steps, policy_args=policy_args),
+            train_dir.with_suffix(".log"), threads=1, slots=slots)
+        seconds_file.parent.mkdir(parents=True, exist_ok=True)
+        seconds_file.write_text(json.dumps({"train_seconds": time.perf_counter() - start}))
+    check_trained_with(last, training_recipe(CONFIG, args.data, policy_args))
+    seconds = json.loads(seconds_file.read_text())["train_seconds"] if seconds_file.is_file() else None
+    return {"folder": folder, "train_seconds": seconds}
+
+
+def evaluate(args: argparse.Namespace, checkpoint: Path, out: Path, slots: threading.Semaphore) -> dict:
+    """lerobot-eval of one checkpoint on every task (reused when finished): per task, each episode's record."""
+    info = out / "eval_info.json"
+    log = out / "episodes.jsonl"
+    if not info.is_file():
+        if out.exists():
+            import shutil
+
+            shutil.rmtree(out)  # a cut-off evaluation: its episode log would count twice
+        cmd = [str(Path(sys.executable).parent / "lerobot-eval"), f"--policy.path={checkpoint}",
+               "--env.type=libero_rgbd", f"--env.task={SUITE}", f"--eval.n_episodes={args.episodes}",
+               "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={out}", f"--env.episode_log={log}"]
+        if args.validate:
+            cmd += ["--env.init_states=false", "--env.seed_offset=0", f"--seed={args.first_seed}"]
+        start = time.perf_counter()
+        run(cmd, out.with_suffix(".log"), threads=1, slots=slots)
+        (out / "eval_seconds.json").write_text(json.dumps({"eval_seconds": time.perf_counter() - start}))
+    episodes = [json.loads(line) for line in log.read_text().splitlines()]
+    per_task: dict[str, list[dict]] = {}
+    for e in episodes:
+        per_task.setdefault(e["task_name"], []).append(e)
+    if any(len(v) != args.episodes for v in per_task.values()) or len(per_task) != 10:
+        raise RuntimeError(f"{log}: expected {args.episodes} episodes of each of 10 tasks, found "
+                           f"{ {k: len(v) for k, v in per_task.items()} }")
+    seconds = json.loads((out / "eval_seconds.json").read_text())["eval_seconds"]
+    return {"per_task": per_task, "eval_seconds": seconds}
+
+
+def cell(args: argparse.Namespace, row: str, seed: int, slots: threading.Semaphore) -> dict:
+    trained = train(args, row, seed, slots)
+    steps = sorted(set(args.checkpoint_steps or []) | {args.steps}) if args.validate else [args.steps]
+    results = {}
+    for step in steps:
+        checkpoint = trained["folder"] / "train" / "checkpoints" / f"{step:06d}" / "pretrained_model"
+        name = f"validation_{args.first_seed}_{step:06d}" if args.validate else "eval"
+        results[step] = evaluate(args, checkpoint, trained["folder"] / name, slots)
+    return {"row": row, "seed": seed, "train_seconds": trained["train_seconds"], "steps": results}
+
+
+def summarize(cells: list[dict], args: argparse.Namespace) -> dict:
+    """Per row and checkpoint step: per task successes over seeds (with Wilson intervals), means, steps used."""
+    out: dict = {}
+    for c in cells:
+        for step, res in c["steps"].items():
+            entry = out.setdefault(c["row"], {}).setdefault(str(step), {"seeds": {}, "tasks": {}})
+            entry["seeds"][str(c["seed"])] = {
+                "success_pct": 100 * float(np.mean([e["success"] for eps in res["per_task"].values() for e in eps])),
+                "train_seconds": c["train_seconds"], "eval_seconds": res["eval_seconds"]}
+            for task, eps in res["per_task"].items():
+                t = entry["tasks"].setdefault(task, {"successes": 0, "episodes": 0, "after_limit": 0, "steps": []})
+                t["successes"] += sum(e["success"] for e in eps)
+                t["episodes"] += len(eps)
+                t["after_limit"] += sum(e["success_after_limit"] for e in eps)
+                t["steps"] += [e["success_step"] for e in eps if e["success"]]
+    for row in out.values():
+        for entry in row.values():
+            for t in entry["tasks"].values():
+                t["pct"] = 100 * t["successes"] / t["episodes"]
+                t["wilson95"] = list(wilson(t["successes"], t["episodes"]))
+                steps = t.pop("steps")
+                t["median_control_steps"] = float(np.median(steps)) if steps else None
+            pcts = [v["success_pct"] for v in entry["seeds"].values()]
+            entry["mean_pct"] = float(np.mean(pcts))
+            total = sum(t["successes"] for t in entry["tasks"].values())
+            n = sum(t["episodes"] for t in entry["tasks"].values())
+            entry["wilson95"] = list(wilson(total, n))
+    return out
+
+
+def markdown(summary: dict, args: argparse.Namespace) -> str:
+    protocol = (f"fresh placements from seed {args.first_seed} (validation)" if args.validate
+                else f"LIBERO's fixed initial states 0-{args.episodes - 1}")
+    lines = [f"# LIBERO-Goal, {args.demos} scripted demos a task, {args.steps} steps, {protocol}", ""]
+    for row, by_step in summary.items():
+        for step, entry in by_step.items():
+            tasks = sorted(entry["tasks"])
+            lines += [f"## {ROW_NAMES.get(ROW_MODES[row], row)} (reconstruction {ROW_MODES[row]}), step {step}", "",
+                      "| task | success % [Wilson 95%] | successes | after the limit | median control steps |",
+                      "|---|---|---|---|---|"]
+            for task in tasks:
+                t = entry["tasks"][task]
+                lo, hi = t["wilson95"]
+                steps = "-" if t["median_control_steps"] is None else f"{t['median_control_steps']:.0f}"
+                lines.append(f"| {task} | {t['pct']:.1f} [{lo:.0f}-{hi:.0f}] | {t['successes']}/{t['episodes']} | "
+                             f"{t['after_limit']} | {steps} |")
+            seeds = ", ".join(f"seed {s}: {v['success_pct']:.1f}" for s, v in entry["seeds"].items())
+            lo, hi = entry["wilson95"]
+            lines += ["", f"Average {entry['mean_pct']:.1f} % [{lo:.1f}-{hi:.1f}] ({seeds}).", ""]
+    lines += ["## Published LIBERO-Goal figures (50 human demos a task, per-step actions, robosuite 1.4)", "",
+              "| policy | success % | source |", "|---|---|---|"]
+    lines += [f"| {name} | {pct} | {src} |" for name, (pct, src) in PUBLISHED.items()]
+    return "\n".join(lines)
+
+
+def plot(summary: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [(row, step, entry) for row, by_step in summary.items() for step, entry in by_step.items()]
+    if not rows:
+        return
+    tasks = sorted(rows[0][2]["tasks"])
+    fig, ax = plt.subplots(figsize=(12, 4.5))
+    width = 0.8 / len(rows)
+    for i, (row, step, entry) in enumerate(rows):
+        pct = [entry["tasks"][t]["pct"] for t in tasks]
+        err = np.array([[entry["tasks"][t]["pct"] - entry["tasks"][t]["wilson95"][0],
+                         entry["tasks"][t]["wilson95"][1] - entry["tasks"][t]["pct"]] for t in tasks]).T
+        ax.bar(np.arange(len(tasks)) + i * width, pct, width, yerr=err, capsize=2, label=f"{row} (step {step})")
+    ax.set_xticks(np.arange(len(tasks)) + 0.4 - width / 2)
+    ax.set_xticklabels([t.replace("_", " ") for t in tasks], rotation=30, ha="right", fontsize=7)
+    ax.set_ylabel("success %")
+    ax.set_ylim(0, 105)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_report(cells: list[dict], args: argparse.Namespace, record_seconds: float) -> None:
+    summary = summarize(cells, args)
+    args.report.parent.mkdir(parents=True, exist_ok=True)
+    report = {"suite": SUITE, "demos_per_task": args.demos, "steps": args.steps, "validate": args.validate,
+              "first_seed": args.first_seed if args.validate else None, "episodes_per_task": args.episodes,
+              "record_seconds": record_seconds, "published": PUBLISHED, "summary": summary,
+              "cells": [{"row": c["row"], "seed": c["seed"], "train_seconds": c["train_seconds"],
+                         "steps": {str(s): {"eval_seconds": r["eval_seconds"], "per_task": r["per_task"]}
+                                   for s, r in c["steps"].items()}} for c in cells]}
+    args.report.with_suffix(".json").write_text(json.dumps(report, indent=1))
+    args.report.with_suffix(".md").write_text(markdown(summary, args) + "\n")
+    plot(summary, args.report.with_suffix(".png"))
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    record_seconds = 0.0 if args.report_only else record(args)
+    slots, lock = threading.Semaphore(args.jobs), threading.Lock()
+    cells: list[dict] = []
+
+    def one(row: str, seed: int) -> None:
+        result = cell(args, row, seed, slots)
+        with lock:
+            cells.append(result)
+            write_report(sorted(cells, key=lambda c: (c["row"], c["seed"])), args, record_seconds)
+            print(f"{row} seed {seed}: " + ", ".join(
+                f"step {s} {100 * np.mean([e['success'] for eps in r['per_task'].values() for e in eps]):.1f} %"
+                for s, r in result["steps"].items()), flush=True)
+
+    if args.report_only:
+        for row in args.rows:
+            for seed in args.seeds:
+                try:
+                    cells.append(cell(args, row, seed, slots) if _finished(args, row, seed) else None)
+                except RuntimeError:
+                    pass
+        write_report([c for c in cells if c], args, record_seconds)
+        return 0
+    with ThreadPoolExecutor(args.jobs) as pool:  # seed-major: an interrupted run holds whole seeds of each row
+        for f in [pool.submit(one, row, seed) for seed in args.seeds for row in args.rows]:
+            f.result()
+    print(markdown(summarize(cells, args), args))
+    return 0
+
+
+def _finished(args: argparse.Namespace, row: str, seed: int) -> bool:
+    folder = cell_folder(args, row, seed)
+    name = f"validation_{args.first_seed}_{args.steps:06d}" if args.validate else "eval"
+    return (folder / name / "eval_info.json").is_file()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
