@@ -130,7 +130,21 @@ def train(args: argparse.Namespace, row: str, seed: int, slots: threading.Semaph
 
 
 def evaluate(args: argparse.Namespace, checkpoint: Path, out: Path, slots: threading.Semaphore) -> dict:
-    """lerobot-eval of one checkpoint on every task (reused when finished): per task, each episode's record."""
+    """lerobot-eval of one checkpoint on every task, one process a task (`--jobs` at once; a finished task is
+    reused): per task, each episode's record."""
+    from lerobot_peract3d.sim.libero.env_config import suite_tasks
+
+    tasks = suite_tasks(SUITE)
+    with ThreadPoolExecutor(len(tasks)) as pool:
+        done = dict(zip(tasks, pool.map(lambda task: evaluate_task(args, checkpoint, task, out / task, slots),
+                                        tasks)))
+    return {"per_task": {task: episodes for task, (episodes, _) in done.items()},
+            "eval_seconds": sum(seconds for _, seconds in done.values())}
+
+
+def evaluate_task(args: argparse.Namespace, checkpoint: Path, task: str, out: Path,
+                  slots: threading.Semaphore) -> tuple[list[dict], float]:
+    """One task's lerobot-eval (reused when finished): its episodes' records and the seconds it took."""
     info = out / "eval_info.json"
     log = out / "episodes.jsonl"
     if not info.is_file():
@@ -139,22 +153,19 @@ def evaluate(args: argparse.Namespace, checkpoint: Path, out: Path, slots: threa
 
             shutil.rmtree(out)  # a cut-off evaluation: its episode log would count twice
         cmd = [str(Path(sys.executable).parent / "lerobot-eval"), f"--policy.path={checkpoint}",
-               "--env.type=libero_rgbd", f"--env.task={SUITE}", f"--eval.n_episodes={args.episodes}",
+               "--env.type=libero_rgbd", f"--env.task={task}", f"--eval.n_episodes={args.episodes}",
                "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={out}", f"--env.episode_log={log}"]
         if args.validate:
             cmd += ["--env.init_states=false", "--env.seed_offset=0", f"--seed={args.first_seed}"]
-        start = time.perf_counter()
-        run(cmd, out.with_suffix(".log"), threads=1, slots=slots)
-        (out / "eval_seconds.json").write_text(json.dumps({"eval_seconds": time.perf_counter() - start}))
+        with slots:
+            start = time.perf_counter()
+            run(cmd, out.with_suffix(".log"), threads=1)
+            (out / "eval_seconds.json").write_text(json.dumps({"eval_seconds": time.perf_counter() - start}))
     episodes = [json.loads(line) for line in log.read_text().splitlines()]
-    per_task: dict[str, list[dict]] = {}
-    for e in episodes:
-        per_task.setdefault(e["task_name"], []).append(e)
-    if any(len(v) != args.episodes for v in per_task.values()) or len(per_task) != 10:
-        raise RuntimeError(f"{log}: expected {args.episodes} episodes of each of 10 tasks, found "
-                           f"{ {k: len(v) for k, v in per_task.items()} }")
-    seconds = json.loads((out / "eval_seconds.json").read_text())["eval_seconds"]
-    return {"per_task": per_task, "eval_seconds": seconds}
+    if len(episodes) != args.episodes or {e["task_name"] for e in episodes} != {task}:
+        raise RuntimeError(f"{log}: expected {args.episodes} episodes of {task}, found "
+                           f"{len(episodes)} of {sorted({e['task_name'] for e in episodes})}")
+    return episodes, json.loads((out / "eval_seconds.json").read_text())["eval_seconds"]
 
 
 def cell(args: argparse.Namespace, row: str, seed: int, slots: threading.Semaphore) -> dict:
@@ -297,8 +308,10 @@ def main(argv=None) -> int:
 
 def _finished(args: argparse.Namespace, row: str, seed: int) -> bool:
     folder = cell_folder(args, row, seed)
+    from lerobot_peract3d.sim.libero.env_config import suite_tasks
+
     name = f"validation_{args.first_seed}_{args.steps:06d}" if args.validate else "eval"
-    return (folder / name / "eval_info.json").is_file()
+    return all((folder / name / task / "eval_info.json").is_file() for task in suite_tasks(SUITE))
 
 
 if __name__ == "__main__":

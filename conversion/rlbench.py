@@ -167,7 +167,8 @@ def import_episodes(args: argparse.Namespace) -> dict:
     print(f"imported {len(todo)} episodes ({skipped} already in the dataset), {writer.frames} frames, {total:.1f} s, "
           f"{writer.frames / max(total, 1e-9):.1f} frames/s -> {args.root}\n  where the time went: "
           + ", ".join(f"{k} {v:.1f} s" for k, v in seconds.items())
-          + " (check: pickles and PNG headers; read: PNG decoding; write: LeRobot's writer; merge: its packing)")
+          + " (check: pickles and PNG headers; setup: importing LeRobot's writer, the lock and recovery; "
+            "read: PNG decoding; write: LeRobot's writer; merge: its packing)")
     return {"episodes": len(todo), "skipped": skipped, "frames": writer.frames, "seconds": round(total, 1),
             "phases_s": {k: round(v, 2) for k, v in seconds.items()}, "root": str(args.root)}
 

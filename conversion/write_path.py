@@ -401,11 +401,14 @@ class DatasetWriter:
     def __init__(self, spec: DatasetSpec, resume: bool):
         self.spec, self.resume = spec, resume
         self.episodes = self.frames = 0
-        self.seconds = {"write": 0.0, "merge": 0.0}
+        self.seconds = {"setup": 0.0, "write": 0.0, "merge": 0.0}
         self._stack = None
 
     def __enter__(self) -> "DatasetWriter":
         from contextlib import ExitStack
+
+        start = time.perf_counter()
+        import lerobot.datasets.lerobot_dataset  # noqa: F401  (its import, ~6 s on one core, is the setup's time)
 
         stack = ExitStack()
         try:
@@ -422,6 +425,7 @@ class DatasetWriter:
             stack.close()
             raise
         self._stack = stack
+        self.seconds["setup"] = time.perf_counter() - start
         return self
 
     def write(self, rows: list[dict]) -> int:

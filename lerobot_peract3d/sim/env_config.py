@@ -7,11 +7,12 @@ entry point is a string, resolved only when an env is made.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import gymnasium as gym
 import torch
 from lerobot.configs import FeatureType, PipelineFeatureType, PolicyFeature
+from lerobot.envs.configs import EnvConfig
 from lerobot.processor import ObservationProcessorStep, PolicyProcessorPipeline, ProcessorStepRegistry
 
 from lerobot_peract3d import schema
@@ -87,3 +88,18 @@ class DepthChannelFirstStep(ObservationProcessorStep):
 def rgbd_env_processors():
     """lerobot-eval runs these around the policy's own processors: depth channel-first before them."""
     return PolicyProcessorPipeline(steps=[DepthChannelFirstStep()]), PolicyProcessorPipeline(steps=[])
+
+
+@dataclass
+class RGBDEnvConfig(EnvConfig):
+    """What every world's `--env.type` shares: the project's cameras as RGB-D observation features mapped to the
+    dataset's keys, a video frame per keyframe, and the depth processor. Each world's config adds its tasks,
+    episodes and gym kwargs."""
+
+    fps: int = 2  # keyframes per second of video, not the control rate
+    features: dict[str, PolicyFeature] = field(
+        default_factory=lambda: rgbd_env_features(schema.CAMERAS, (schema.IMAGE_HEIGHT, schema.IMAGE_WIDTH)))
+    features_map: dict[str, str] = field(default_factory=lambda: rgbd_features_map(schema.CAMERAS))
+
+    def get_env_processors(self):
+        return rgbd_env_processors()

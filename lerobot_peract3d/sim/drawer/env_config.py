@@ -5,43 +5,33 @@ Import-cheap on purpose (no robosuite): the gym entry point is a string, resolve
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
-from lerobot.configs import PolicyFeature
 from lerobot.envs.configs import EnvConfig
 
 from lerobot_peract3d import schema
-from lerobot_peract3d.sim.env_config import (
-    register_gym_ids, rgbd_env_features, rgbd_env_processors, rgbd_features_map,
-)
+from lerobot_peract3d.sim.env_config import RGBDEnvConfig, register_gym_ids
 
 GYM_NAMESPACE = "gym_robosuite_drawer"
 ENTRY_POINT = "lerobot_peract3d.sim.drawer.env:DrawerKeyframeEnv"
-IMAGE_SIZE = (schema.IMAGE_HEIGHT, schema.IMAGE_WIDTH)
 
 
 @EnvConfig.register_subclass("robosuite_drawer")
 @dataclass
-class RobosuiteDrawerEnv(EnvConfig):
+class RobosuiteDrawerEnv(RGBDEnvConfig):
     """`task` is the test condition (schema.CONDITIONS); the drawer is drawn per episode unless given."""
 
     task: str | None = "open_drawer"
-    fps: int = 2  # keyframes per second of video, not the control rate
     drawer: str = "random"
     episode_length: int = schema.MAX_KEYFRAMES  # in keyframes
     # episode seed = seed_offset + lerobot-eval's seed + i: the default keeps eval seeds apart from recorded ones;
     # 0 replays the recording seeds (the training episodes), which is how the benchmark picks its checkpoint
     seed_offset: int = schema.EVAL_SEED_OFFSET
-    features: dict[str, PolicyFeature] = field(default_factory=lambda: rgbd_env_features(schema.CAMERAS, IMAGE_SIZE))
-    features_map: dict[str, str] = field(default_factory=lambda: rgbd_features_map(schema.CAMERAS))
 
     def __post_init__(self):
         if self.task not in schema.CONDITIONS:
             raise ValueError(f"--env.task={self.task!r} is not a condition; expected one of {schema.CONDITIONS}")
         schema.check_drawer(self.drawer, "--env.drawer")
-
-    def get_env_processors(self):
-        return rgbd_env_processors()
 
     @property
     def gym_kwargs(self) -> dict:

@@ -19,7 +19,7 @@ from lerobot_peract3d.sim.keyframe_env import KeyframeEnv, execute_keyframe
 from lerobot_peract3d.sim.libero.world import MAX_CONTROL_STEPS, SCENE_BOUNDS, LiberoEpisode
 
 RENDER_CAMERA = "front"
-MAX_KEYFRAMES = 12  # the experts' demos take 3-8 keyframes
+MAX_KEYFRAMES = 20  # the experts' demos take 4-11 keyframes; the control-step limit is what ends most episodes
 OVERRUN = 2  # an episode is cut at this many times the suite's control-step limit
 
 

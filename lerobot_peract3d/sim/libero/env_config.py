@@ -13,21 +13,19 @@ from __future__ import annotations
 
 import ast
 import importlib.util
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
 
 import gymnasium as gym
-from lerobot.configs import PolicyFeature
 from lerobot.envs.configs import EnvConfig
 
 from lerobot_peract3d import schema
-from lerobot_peract3d.sim.env_config import rgbd_env_features, rgbd_env_processors, rgbd_features_map
+from lerobot_peract3d.sim.env_config import RGBDEnvConfig
 
 GYM_NAMESPACE = "gym_libero_rgbd"
 ENTRY_POINT = "lerobot_peract3d.sim.libero.env:LiberoKeyframeEnv"
 SUITES = ("libero_goal",)  # the suites whose experts, bounds and cameras this world has
-IMAGE_SIZE = (schema.IMAGE_HEIGHT, schema.IMAGE_WIDTH)
 
 
 TASK_MAP = "libero/benchmark/libero_suite_task_map.py"  # LIBERO's suite -> task names, a literal dict
@@ -52,13 +50,12 @@ def suite_tasks(suite: str) -> list[str]:
 
 @EnvConfig.register_subclass("libero_rgbd")
 @dataclass
-class LiberoRGBDEnv(EnvConfig):
+class LiberoRGBDEnv(RGBDEnvConfig):
     """LIBERO with RGB-D cameras and calibration for a 3D policy, in the benchmark's protocol (see env.py)."""
 
     task: str | None = "libero_goal"
-    fps: int = 2  # keyframes per second of video, not the control rate
     suite: str = "libero_goal"
-    episode_length: int = 12  # in keyframes
+    episode_length: int = 20  # in keyframes; the control-step limit ends an episode first (experts: 4-11 keyframes)
     # True: episodes start from the benchmark's fixed initial states, `first_init_state` on, in order (the
     # evaluation). False: fresh placements, episode seed = seed_offset + lerobot-eval's seed + i (validation)
     init_states: bool = True
@@ -66,8 +63,6 @@ class LiberoRGBDEnv(EnvConfig):
     seed_offset: int = schema.EVAL_SEED_OFFSET
     max_control_steps: int | None = None  # None: the suite's limit (LIBERO-Goal: 300)
     episode_log: str | None = None  # a JSONL file: one line per episode (control steps, success step, limit)
-    features: dict[str, PolicyFeature] = field(default_factory=lambda: rgbd_env_features(schema.CAMERAS, IMAGE_SIZE))
-    features_map: dict[str, str] = field(default_factory=lambda: rgbd_features_map(schema.CAMERAS))
 
     def __post_init__(self):
         if self.suite not in SUITES:
@@ -81,9 +76,6 @@ class LiberoRGBDEnv(EnvConfig):
 
     def tasks(self) -> list[str]:
         return suite_tasks(self.suite) if self.task == self.suite else [self.task]
-
-    def get_env_processors(self):
-        return rgbd_env_processors()
 
     @property
     def gym_kwargs(self) -> dict:
