@@ -83,6 +83,26 @@ def test_table_and_two_cameras_agree_on_the_cabinet(world):
     assert len(table) > 100 and abs(np.median(table[:, 2]) - 0.8) < 0.005
 
 
+def test_two_worlds_in_one_process_each_render_their_own_scene(world):
+    """lerobot-eval holds an env per task in one process, and a closed env's GL context goes with it: each world
+    must render its own scene whatever context another world made current since."""
+    from lerobot_peract3d.sim.drawer.world import CabinetWorld
+
+    world.reset_episode(draw_episode(5))
+    before = world.render_frames()
+    other = CabinetWorld(draw_episode(6))  # its context is now the current one
+    other.reset_episode(draw_episode(6))
+    theirs = other.render_frames()
+    again = world.render_frames()
+    other.close()  # and now freed
+    after_close = world.render_frames()
+    for cam in before:
+        assert not np.array_equal(theirs[cam].depth, before[cam].depth), cam
+        for frames in (again, after_close):
+            np.testing.assert_array_equal(frames[cam].rgb, before[cam].rgb, err_msg=cam)
+            np.testing.assert_array_equal(frames[cam].depth, before[cam].depth, err_msg=cam)
+
+
 def test_corrupted_frame_is_caught(world, monkeypatch):
     rgb = np.zeros((8, 8, 3), np.uint8)
     depth = np.full((8, 8), 0.99, np.float32)

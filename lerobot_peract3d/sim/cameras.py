@@ -63,11 +63,37 @@ def validate_frame(cam: str, rgb: np.ndarray, depth_normalized: np.ndarray) -> N
             f"(min {np.nanmin(depth_normalized):.3g}); a cold numba cache does this: run `python -m lerobot_peract3d.sim.prime`")
 
 
+def make_render_context_current(sim) -> None:
+    """Bind OpenGL and make `sim`'s own GL context current. robosuite renders into, and frees its GL objects
+    from, whichever context is current: with several sims in one process (lerobot-eval holds an env per task)
+    that is the last one made, so another sim's render reads a foreign scene and its close deletes this sim's
+    framebuffers; freeing an EGL context also releases the thread's EGL state, its API binding included. Call it
+    before rendering and before closing a sim."""
+    if sim is None or getattr(sim, "_render_context_offscreen", None) is None:
+        return
+    context = sim._render_context_offscreen.gl_ctx
+    if type(context).__module__.endswith("egl_context"):
+        from OpenGL import EGL
+
+        EGL.eglBindAPI(EGL.EGL_OPENGL_API)
+    context.make_current()
+
+
+class FreesItsOwnRenderer:
+    """A robosuite env mixin: its sim's GL objects are freed from its own context (see
+    `make_render_context_current`), on close and on a hard reset alike."""
+
+    def _destroy_sim(self):
+        make_render_context_current(self.sim)
+        super()._destroy_sim()
+
+
 def render_cameras(sim, height: int, width: int, mujoco_names: dict[str, str]) -> dict[str, CameraFrame]:
     """Render RGB and metric depth from each camera (our name -> the MuJoCo camera's) with its calibration at this
     instant."""
     from robosuite.utils import camera_utils
 
+    make_render_context_current(sim)
     frames = {}
     for cam, mj_name in mujoco_names.items():
         rgb, depth = sim.render(width=width, height=height, camera_name=mj_name, depth=True)

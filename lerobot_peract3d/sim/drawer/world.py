@@ -18,7 +18,9 @@ from robosuite.models.tasks import ManipulationTask
 
 from lerobot_peract3d import schema
 from lerobot_peract3d.schema import CAMERAS, CONDITIONS, DRAWERS, IMAGE_HEIGHT, IMAGE_WIDTH, check_drawer
-from lerobot_peract3d.sim.cameras import WRIST_CAMERA_MJ, CameraFrame, add_look_at_cameras, render_cameras
+from lerobot_peract3d.sim.cameras import (
+    WRIST_CAMERA_MJ, CameraFrame, FreesItsOwnRenderer, add_look_at_cameras, render_cameras,
+)
 from lerobot_peract3d.sim.drawer.cabinet import CabinetSpec, spec_for, write_cabinet_xml
 from lerobot_peract3d.sim.world import RobosuiteArm
 
@@ -82,7 +84,7 @@ def _panda_osc_config() -> dict:
     return cfg
 
 
-class CabinetWorld(RobosuiteArm, ManipulationEnv):
+class CabinetWorld(RobosuiteArm, FreesItsOwnRenderer, ManipulationEnv):
     """robosuite env of the drawer task, a `sim.world.World`. Call `reset_episode(spec)`; cameras render only when
     asked."""
 

@@ -24,7 +24,9 @@ import numpy as np
 
 from lerobot_peract3d import schema
 from lerobot_peract3d.schema import CAMERAS, IMAGE_HEIGHT, IMAGE_WIDTH
-from lerobot_peract3d.sim.cameras import WRIST_CAMERA_MJ, CameraFrame, add_look_at_cameras, render_cameras
+from lerobot_peract3d.sim.cameras import (
+    WRIST_CAMERA_MJ, CameraFrame, FreesItsOwnRenderer, add_look_at_cameras, render_cameras,
+)
 from lerobot_peract3d.sim.world import RobosuiteArm
 
 SETTLE_STEPS = 10  # LeRobot's LiberoEnv num_steps_wait
@@ -153,7 +155,7 @@ def _world_env_class(problem_cls: type, fast_render: bool) -> type:
     LIBERO checks against the BDDL file's problem name."""
     import mujoco
 
-    class Env(problem_cls):
+    class Env(FreesItsOwnRenderer, problem_cls):
         def _setup_camera(self, mujoco_arena):
             super()._setup_camera(mujoco_arena)
             add_look_at_cameras(mujoco_arena, {MUJOCO_CAMERAS[c]: pose for c, pose in STATIC_CAMERAS.items()})
