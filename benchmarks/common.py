@@ -90,6 +90,12 @@ def run(cmd: list[str], log: Path, threads: int | None = None, slots: threading.
         raise RuntimeError(f"{cmd[0]} failed (exit {rc}); last lines of {log}:\n" + "".join(open(log).readlines()[-30:]))
 
 
+def eval_command(checkpoint: Path, env_args: list[str], episodes: int, out: Path) -> list[str]:
+    """lerobot-eval of one checkpoint on the CPU, one env at a time, into `out`; `env_args` pick the env."""
+    return [str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", *env_args, f"--eval.n_episodes={episodes}",
+            "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={out}"]
+
+
 def evaluate(checkpoint: Path, condition: str, episodes: int, out: Path, seed: int, seed_offset: int | None = None,
              threads: int | None = None, policy_args: tuple[str, ...] = (),
              slots: threading.Semaphore | None = None) -> list[bool]:
@@ -103,9 +109,8 @@ def evaluate(checkpoint: Path, condition: str, episodes: int, out: Path, seed: i
             raise RuntimeError(f"{out} holds a run with policy args {ran_with}, not {list(policy_args)}: "
                                "remove it or pass another output folder")
     else:
-        cmd = [str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--env.type=robosuite_drawer",
-               f"--env.task={condition}", f"--eval.n_episodes={episodes}", "--eval.batch_size=1",
-               "--policy.device=cpu", f"--seed={seed}", f"--output_dir={out}"]
+        cmd = eval_command(checkpoint, ["--env.type=robosuite_drawer", f"--env.task={condition}"], episodes, out)
+        cmd.append(f"--seed={seed}")
         if seed_offset is not None:
             cmd.append(f"--env.seed_offset={seed_offset}")
         cmd += [f"--policy.{a}" for a in policy_args]

@@ -32,7 +32,9 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import ROW_NAMES, check_trained_with, run, train_command, training_recipe, wilson
+from benchmarks.common import (
+    ROW_NAMES, check_trained_with, eval_command, run, train_command, training_recipe, wilson,
+)
 from lerobot_peract3d import schema
 
 CONFIG = "configs/libero_goal.json"
@@ -152,9 +154,8 @@ def evaluate_task(args: argparse.Namespace, checkpoint: Path, task: str, out: Pa
             import shutil
 
             shutil.rmtree(out)  # a cut-off evaluation: its episode log would count twice
-        cmd = [str(Path(sys.executable).parent / "lerobot-eval"), f"--policy.path={checkpoint}",
-               "--env.type=libero_rgbd", f"--env.task={task}", f"--eval.n_episodes={args.episodes}",
-               "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={out}", f"--env.episode_log={log}"]
+        cmd = eval_command(checkpoint, ["--env.type=libero_rgbd", f"--env.task={task}", f"--env.episode_log={log}"],
+                           args.episodes, out)
         if args.validate:
             cmd += ["--env.init_states=false", "--env.seed_offset=0", f"--seed={args.first_seed}"]
         with slots:

@@ -99,8 +99,9 @@ class LiberoKeyframeEnv(KeyframeEnv):
         return obs, reward, terminated, truncated, info
 
     def step_info(self) -> dict:
+        late = self._success_step is not None and self._success_step > self.control_step_limit
         return {"control_steps": self.world.control_steps, "success_step": self._success_step,
-                "success_after_limit": self._success_step is not None and self._success_step > self.control_step_limit}
+                "success_after_limit": late}
 
     def _log_episode(self) -> None:
         if self.episode_log is None:
@@ -108,10 +109,8 @@ class LiberoKeyframeEnv(KeyframeEnv):
         episode = self.world.episode
         record = {"suite": self.suite_name, "task": self.task, "task_name": self.world.task_name,
                   "init_state": episode.init_state, "seed": episode.seed, "keyframes": self._steps,
-                  "control_steps": self.world.control_steps, "success_step": self._success_step,
-                  "limit": self.control_step_limit,
-                  "success": self._success_step is not None and self._success_step <= self.control_step_limit,
-                  "success_after_limit": self._success_step is not None and self._success_step > self.control_step_limit}
+                  "limit": self.control_step_limit, **self.step_info()}
+        record["success"] = record["success_step"] is not None and not record["success_after_limit"]
         self.episode_log.parent.mkdir(parents=True, exist_ok=True)
         with open(self.episode_log, "a") as f:
             f.write(json.dumps(record) + "\n")
