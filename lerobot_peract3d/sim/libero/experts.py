@@ -406,11 +406,3 @@ EXPERTS: dict[str, Expert] = {  # LIBERO-Goal's task name -> its expert
     "put_the_bowl_on_the_plate": put_the_bowl_on_the_plate,
     "put_the_wine_bottle_on_the_rack": put_the_wine_bottle_on_the_rack,
 }
-
-
-def libero_goal_expert(world) -> Iterator[Waypoint]:
-    """The expert of the world's current task (an `Expert` for `record_demo`, whatever the episode's task)."""
-    name = world.task_name
-    if name not in EXPERTS:
-        raise KeyError(f"no scripted expert for task {name!r}; there are experts for {sorted(EXPERTS)}")
-    yield from EXPERTS[name](world)

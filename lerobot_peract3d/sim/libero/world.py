@@ -312,13 +312,6 @@ class LiberoWorld(RobosuiteArm):
         return self.suite.instruction(self._current_episode().task)
 
     @property
-    def bddl_language(self) -> str:
-        """The BDDL file's own `:language` line (differs in wording from `instruction` for some tasks). LIBERO's
-        `language_instruction` property reads a key its parser never writes, so the parsed words are joined here."""
-        words = self.robosuite_env.parsed_problem["language_instruction"]
-        return words if isinstance(words, str) else " ".join(words)
-
-    @property
     def task_name(self) -> str:
         return self.suite.task_names[self._current_episode().task]
 
@@ -411,9 +404,6 @@ class LiberoWorld(RobosuiteArm):
 
     def site_size(self, site: str) -> np.ndarray:
         return np.array(self.sim.model.site_size[self.sim.model.site_name2id(site)])
-
-    def joint_qpos(self, joint: str) -> float:
-        return float(self.sim.data.qpos[self.sim.model.get_joint_qpos_addr(joint)])
 
     def geom_boxes(self, body: str) -> list[tuple[np.ndarray, np.ndarray]]:
         """(centre, half extents along world axes) of each colliding box geom of `body`, e.g. a drawer handle."""
