@@ -27,9 +27,9 @@ def random_patch_mask(batch_size: int, num_patches: int, ratio: float = 0.8, sam
     if torch.rand((), generator=generator, device=device) < expected - n_samples:
         n_samples += 1
     chosen = torch.rand(batch_size, generator=generator, device=device).argsort()[:n_samples]  # (S,)
-    # rank of each patch in a random permutation per sample; the first n_hidden are hidden
-    rank = torch.rand(batch_size, num_patches, generator=generator, device=device).argsort(-1).argsort(-1)
-    mask = rank < n_hidden  # (B, P)
+    # the first n_hidden patches of a random permutation per sample are hidden
+    order = torch.rand(batch_size, num_patches, generator=generator, device=device).argsort(-1)  # (B, P)
+    mask = torch.zeros(batch_size, num_patches, dtype=torch.bool, device=device).scatter_(1, order[:, :n_hidden], True)
     sample_on = torch.zeros(batch_size, dtype=torch.bool, device=device)
     sample_on[chosen] = True
     return mask & sample_on[:, None]

@@ -117,7 +117,8 @@ class PerAct3DPolicy(PreTrainedPolicy):
         s = self.config.inference_shifts
         shifts = view_shifts(s, self.voxelizer.voxel_edge_m(), self.config.patch_size).to(points)  # (S, 3) metres
         if s > 1:  # the copies as one batch, copy-major: (S * B, ...)
-            points = (points[None] + shifts[:, None, None]).flatten(0, 1)  # (S * B, N, 3)
+            points, colors, valid = self.voxelizer.drop_unreachable(points, colors, valid, float(shifts.abs().max()))
+            points = (points[None] + shifts[:, None, None]).flatten(0, 1)  # (S * B, M, 3)
             colors, valid, proprio, tasks = colors.repeat(s, 1, 1), valid.repeat(s, 1), proprio.repeat(s, 1), tasks * s
         out = self._run_network(self.voxelizer(points, colors, valid), None, proprio, tasks, offset_patch=None,
                                 recon=False, top_patches=self.config.inference_patches)

@@ -28,6 +28,7 @@ from lerobot_peract3d.geometry import as_matrices, check_calibration, depth_to_w
 # the workspace then passes the in-workspace check): refused, never rescaled
 MIN_MEDIAN_DEPTH_M = 0.02
 DEPTH_CHECK_STRIDE = 8  # the check reads every 8th pixel per axis
+WORKSPACE_CHECK_STRIDE = 8  # the workspace check reads every 8th point first
 
 
 @dataclass
@@ -107,7 +108,7 @@ def _camera_view(batch: dict, cam: str, metres_per_unit: Tensor, dev) -> _Camera
     b = rgb.shape[0]
     if b == 0:
         raise ValueError(f"{schema.rgb_key(cam)} holds an empty batch (batch size 0)")
-    if not torch.isfinite(rgb).all():
+    if not _all_finite(rgb):
         raise ValueError(f"{schema.rgb_key(cam)} holds non-finite values (NaN or inf)")
     k = as_matrices(batch[schema.intrinsics_key(cam)], 3, schema.intrinsics_key(cam), b).to(dev)
     t = as_matrices(batch[schema.extrinsics_key(cam)], 4, schema.extrinsics_key(cam), b).to(dev)
@@ -127,8 +128,12 @@ def _fuse(views: dict[str, _CameraView], max_depth_m: float) -> tuple[Tensor, Te
         t = torch.stack([views[cam].extrinsics for cam in group], 1).flatten(0, 1)  # (B*C, 4, 4)
         points.append(depth_to_world_points(depth, k, t).reshape(b, c * h * w, 3))  # (B, C*H*W, 3)
         valid.append(valid_depth_mask(depth, max_depth_m).reshape(b, c * h * w))
-        rgb = torch.stack([views[cam].rgb for cam in group], 1)  # (B, C, 3, H, W)
-        colors.append(rgb.permute(0, 1, 3, 4, 2).reshape(b, c * h * w, 3) * 2.0 - 1.0)  # [-1, 1]
+        rgb = torch.stack([views[cam].rgb for cam in group], 1).permute(0, 1, 3, 4, 2)  # (B, C, H, W, 3) view
+        # 2 x - 1 written straight into the point order: the permute needs no copy of its own
+        scaled = torch.mul(rgb, 2.0, out=torch.empty(b, c, h, w, 3, dtype=rgb.dtype, device=rgb.device)).sub_(1.0)
+        colors.append(scaled.reshape(b, c * h * w, 3))  # [-1, 1]
+    if len(points) == 1:  # one image size: no concatenation copy
+        return points[0], colors[0], valid[0]
     return torch.cat(points, 1), torch.cat(colors, 1), torch.cat(valid, 1)  # (B, N, ...)
 
 
@@ -137,7 +142,14 @@ def _check_workspace(points: Tensor, valid: Tensor, views: dict[str, _CameraView
     """Every sample has a valid point inside the scene bounds; else an error with each camera's counts."""
     lo = torch.tensor(cfg.scene_bounds[:3], device=points.device)
     hi = torch.tensor(cfg.scene_bounds[3:], device=points.device)
-    usable = valid & ((points >= lo) & (points < hi)).all(-1)
+
+    def usable_points(step: int) -> Tensor:
+        return valid[:, ::step] & ((points[:, ::step] >= lo) & (points[:, ::step] < hi)).all(-1)
+
+    # every 8th point first: a sample with a usable point there has one; only the others need the full test
+    if usable_points(WORKSPACE_CHECK_STRIDE).any(-1).all():
+        return
+    usable = usable_points(1)
     empty = (~usable.any(-1)).nonzero().flatten()
     if not empty.numel():
         return
@@ -239,3 +251,9 @@ def _depth_scale(batch: dict, cfg: PerAct3DConfig, device) -> Tensor:
         raise ValueError(f"the depth unit is not known (depth_unit={cfg.depth_unit!r}): set the config's depth_unit "
                          f"to one of {tuple(schema.DEPTH_UNITS)}, or build the policy from the dataset's metadata")
     return torch.full((1, 1, 1, 1), schema.DEPTH_UNITS[cfg.depth_unit], device=device)
+
+
+def _all_finite(x: Tensor) -> bool:
+    """torch.isfinite(x).all(), in one reduction where it is true: a sum is finite unless an element is not,
+    or finite elements overflow it, in which case the elementwise test decides."""
+    return bool(torch.isfinite(x.sum())) or bool(torch.isfinite(x).all())

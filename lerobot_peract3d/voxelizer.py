@@ -139,9 +139,10 @@ class Voxelizer:
     """Scatter-mean voxelization of batched point clouds on their own device.
 
     Points outside `bounds` (x_min, y_min, z_min, x_max, y_max, z_max) or flagged invalid are dropped.
-    Two passes and no sort: (1) mark the occupied patches of the batch (a bool scatter over B * P^3 bins),
-    (2) scatter-add every point's [xyz, rgb, 1] into a compact (V * p^3) table of just those patches. Dropped
-    points go to one extra dump row, so no point is ever gathered or compacted.
+    Two passes and no sort, over the kept points only (compacted in their batch order, so every voxel's sum
+    adds the same points in the same order): (1) mark the occupied patches of the batch (a bool scatter over
+    B * P^3 bins), (2) index-add every point's [xyz, rgb, 1] into a compact (V * p^3) table of just those
+    patches, then divide the voxels that hold points by their counts.
     """
 
     def __init__(self, bounds, grid: int, patch: int):
@@ -157,6 +158,21 @@ class Voxelizer:
         lo, hi = torch.tensor(self.bounds[:3]), torch.tensor(self.bounds[3:])
         return (hi - lo) / self.grid
 
+    def drop_unreachable(self, points: Tensor, rgb: Tensor, valid: Tensor, margin_m: float) -> tuple[Tensor, Tensor, Tensor]:
+        """points (B, N, 3), rgb (B, N, 3), valid (B, N) -> the same with only the valid points within `margin_m`
+        (plus one voxel) of the bounds, (B, M, ...) in their order, padded with invalid rows: what any copy of
+        the scene shifted by at most `margin_m` per axis can keep, so its voxel grid is unchanged."""
+        pad = margin_m + float(self.voxel_edge_m().max())
+        lo = torch.tensor(self.bounds[:3], device=points.device, dtype=points.dtype) - pad
+        hi = torch.tensor(self.bounds[3:], device=points.device, dtype=points.dtype) + pad
+        keep = valid & ((points >= lo) & (points < hi)).all(-1)  # (B, N)
+        if points.shape[0] == 1:
+            rows = keep[0].nonzero().flatten()  # (M,)
+            return points[:, rows], rgb[:, rows], keep[:, rows]
+        order = torch.argsort((~keep).to(torch.uint8), dim=1, stable=True)[:, :int(keep.sum(1).max())]  # (B, M)
+        return (points.gather(1, order[..., None].expand(-1, -1, 3)), rgb.gather(1, order[..., None].expand(-1, -1, 3)),
+                keep.gather(1, order))
+
     def __call__(self, points: Tensor, rgb: Tensor, valid: Tensor | None = None) -> VoxelBatch:
         """points (B, N, 3) world metres, rgb (B, N, 3) in [-1, 1], valid (B, N) bool -> VoxelBatch."""
         b, n, _ = points.shape
@@ -171,34 +187,33 @@ class Voxelizer:
         keep = ((ijk_f >= 0) & (ijk_f < g)).all(-1)  # (B, N); NaN fails both tests
         if valid is not None:
             keep &= valid
+        kept = keep.flatten().nonzero().flatten()  # (M,) kept points in batch order: the sums' order is unchanged
+        ijk_f = ijk_f.reshape(-1, 3).index_select(0, kept)  # (M, 3)
         # float arithmetic on exact small integers (< 2^24) is much cheaper than int64 division on a CPU
-        pf = torch.floor(ijk_f / p)  # (B, N, 3) patch coordinates
-        patch = pf @ torch.tensor([m * m, m, 1.0], device=dev, dtype=dt)  # (B, N) patch id
-        offset = (ijk_f - pf * p) @ torch.tensor([p * p, p, 1.0], device=dev, dtype=dt)  # (B, N) voxel in patch
-        sample = torch.arange(b, device=dev, dtype=dt)[:, None] * npatch
-        dump = b * npatch
-        gpatch = torch.where(keep, patch + sample, dump).long().flatten()  # (B*N,) dropped points -> dump
-        occupied = torch.zeros(dump + 1, dtype=torch.bool, device=dev)
+        pf = torch.floor(ijk_f / p)  # (M, 3) patch coordinates
+        patch = pf @ torch.tensor([m * m, m, 1.0], device=dev, dtype=dt)  # (M,) patch id
+        offset = (ijk_f - pf * p) @ torch.tensor([p * p, p, 1.0], device=dev, dtype=dt)  # (M,) voxel in patch
+        sample = torch.div(kept, n, rounding_mode="floor")  # (M,)
+        gpatch = sample * npatch + patch.long()  # (M,) batch-flat patch id
+        occupied = torch.zeros(b * npatch, dtype=torch.bool, device=dev)
         occupied[gpatch] = True
-        occupied[dump] = False
         patch_u = occupied.nonzero().flatten()  # (V,) sorted batch-flat patch ids
         v = patch_u.numel()
-        row_of = torch.cumsum(occupied, 0) - 1  # (B*P^3 + 1,) row of each occupied patch
-        row_of[dump] = v  # dump row
-        cell = row_of[gpatch] * p3 + torch.where(keep, offset, 0.0).long().flatten()  # (B*N,) compact table row
-        src = torch.cat([points, rgb.to(dt), torch.ones(b, n, 1, device=dev, dtype=dt)], -1).reshape(-1, STORED_FEATURES)
-        acc = torch.zeros((v + 1) * p3, STORED_FEATURES, device=dev, dtype=dt).scatter_add_(
-            0, cell[:, None].expand(-1, STORED_FEATURES), src)
-        acc = acc[: v * p3].reshape(v, p3, STORED_FEATURES)  # (V, p^3, 7) sums of [xyz, rgb] and counts
-        count = acc[..., OCCUPANCY_CHANNEL]
+        row_of = torch.cumsum(occupied, 0) - 1  # (B*P^3,) row of each occupied patch
+        cell = row_of[gpatch] * p3 + offset.long()  # (M,) compact table row
+        src = torch.cat([points.reshape(-1, 3).index_select(0, kept), rgb.to(dt).reshape(-1, 3).index_select(0, kept),
+                         torch.ones(kept.numel(), 1, device=dev, dtype=dt)], -1)  # (M, 7)
+        acc = torch.zeros(v * p3, STORED_FEATURES, device=dev, dtype=dt).index_add_(0, cell, src)
+        features = acc.reshape(v, p3, STORED_FEATURES)  # (V, p^3, 7) sums of [xyz, rgb] and counts
+        count = features[..., OCCUPANCY_CHANNEL].clone()  # (V, p^3)
         occ = count > 0
         pid = patch_u % npatch
-        # (V, p^3, 7) written in place: mean [xyz, rgb] (0 where empty), then occupancy; one pass each
-        features = torch.empty(v, p3, STORED_FEATURES, device=dev, dtype=dt)
-        torch.div(acc[..., :6], count.clamp(min=1)[..., None], out=features[..., :6])
-        features[..., OCCUPANCY_CHANNEL] = occ
+        # mean [xyz, rgb] at the filled voxels, and count / count = 1 is their occupancy; empty voxels stay 0
+        flat = features.view(-1, STORED_FEATURES)
+        filled = occ.flatten().nonzero().flatten()  # (F,) voxels holding points; the others stay all zero
+        flat.index_copy_(0, filled, flat.index_select(0, filled).div_(count.flatten().index_select(0, filled)[:, None]))
         return VoxelBatch(
             batch_size=b, grid=g, patch=p, patch_sample=patch_u // npatch, patch_id=pid,
             patch_features=features, voxel_occupied=occ, voxel_count=count,
-            patch_occupied=occupied[:dump].reshape(b, npatch),
+            patch_occupied=occupied.reshape(b, npatch),
         )

@@ -70,6 +70,22 @@ def test_voxelizer_matches_naive_loop(g, p):
     assert int(vox.voxel_count.sum()) == n_kept  # every kept point counted once, dropped ones never
 
 
+@pytest.mark.parametrize("b", [1, 3])
+def test_dropping_unreachable_points_leaves_every_shifted_grid_unchanged(b):
+    g, p = 20, 5
+    vox = Voxelizer(BOUNDS, g, p)
+    pts, rgb, valid = (torch.from_numpy(x) for x in random_cloud(b, 600, g, BOUNDS, seed=b))
+    # points just outside the bounds, which a shift can bring in
+    pts[:, :40] = torch.tensor(BOUNDS[:3]) - 0.02 * torch.rand(b, 40, 3)
+    margin = float(vox.voxel_edge_m().max()) * p / 2
+    kept_pts, kept_rgb, kept_valid = vox.drop_unreachable(pts, rgb, valid, margin)
+    assert kept_pts.shape[1] < pts.shape[1] and kept_valid.sum() < valid.sum()
+    for shift in (torch.zeros(3), torch.full((3,), margin), torch.full((3,), -margin), torch.tensor([margin, -margin, 0])):
+        before, after = vox(pts + shift, rgb, valid), vox(kept_pts + shift, kept_rgb, kept_valid)
+        for name in ("patch_sample", "patch_id", "patch_features", "voxel_count", "patch_occupied"):
+            assert torch.equal(getattr(before, name), getattr(after, name)), name
+
+
 def test_voxelizer_empty_and_all_dropped():
     vox = Voxelizer(BOUNDS, 10, 5)(torch.full((2, 50, 3), 9.0), torch.zeros(2, 50, 3))
     assert vox.patch_id.numel() == 0 and vox.patch_features.shape == (0, 125, STORED_FEATURES)
