@@ -36,14 +36,12 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.common import (
-    REPO_ID, ROWS, TRAIN_SEED, VALIDATION_DATA, VALIDATION_DEMOS, VALIDATION_SEED, check_trained_with, evaluate,
-    record_demos, run, train_command, training_recipe,
+    REPO_ID, ROWS, SUMMARY_EFFECT_POINTS, TRAIN_SEED, VALIDATION_DATA, VALIDATION_DEMOS, VALIDATION_SEED,
+    check_trained_with, evaluate, paired_difference, record_demos, run, train_command, training_recipe,
 )
 from lerobot_peract3d.schema import CONDITIONS
 
 BASELINE = "PerAct"
-SUMMARY_EFFECT_POINTS = 5.0  # the difference whose seed count the report gives
-BOOTSTRAP_DRAWS = 10_000
 # docs/results/decision_rules/decision_rule_ablation.txt, written before the grid ran
 SEEDS_TO_READ = 3  # a setting is read only once every row has this many training seeds
 SATURATED_PCT = 95.0  # every row's mean at or above it: no row can pull ahead
@@ -186,23 +184,6 @@ def success_matrix(cells: list[dict], setting: str, row: str, seeds: list[int], 
     by_seed = {c["seed"]: c for c in cells if c["setting"] == setting and c["row"] == row}
     return np.array([[s for cond in conditions for s in by_seed[seed]["successes"][cond]] for seed in seeds],
                     dtype=float)
-
-
-def paired_difference(row: np.ndarray, baseline: np.ndarray, rng: np.random.Generator) -> dict:
-    """Mean difference in success points (row - baseline) over seeds x paired episodes, its 95% bootstrap interval
-    (seeds resampled, then episodes within each resampled seed), and the seeds a 5-point difference would need."""
-    diff = 100 * (row - baseline)  # (S, E) in points
-    s, e = diff.shape
-    seed_draw = rng.integers(0, s, size=(BOOTSTRAP_DRAWS, s))
-    episode_draw = rng.integers(0, e, size=(BOOTSTRAP_DRAWS, s, e))
-    boot = diff[seed_draw[..., None], episode_draw].mean(axis=(1, 2))
-    per_seed = diff.mean(1)
-    sd = float(per_seed.std(ddof=1)) if s > 1 else float("nan")
-    z = 1.959964 + 0.841621  # two-sided 5%, 80% power
-    needed = math.ceil((z * sd / SUMMARY_EFFECT_POINTS) ** 2) if s > 1 and sd > 0 else None
-    return {"mean_points": float(diff.mean()), "ci95": [float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))],
-            "per_seed_points": [float(x) for x in per_seed], "per_seed_sd_points": sd,
-            f"seeds_for_{SUMMARY_EFFECT_POINTS:g}_points": needed}
 
 
 def summarize(cells: list[dict], conditions: list[str]) -> dict:

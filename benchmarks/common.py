@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import subprocess
 import sys
@@ -36,6 +37,8 @@ TRAIN_DATA = Path("data/open_drawer_keyframes")  # 10 demos with random drawers,
 VALIDATION_DATA = Path("data/validation_keyframes")
 VALIDATION_SEED = 1000
 VALIDATION_DEMOS = 20
+SUMMARY_EFFECT_POINTS = 5.0  # the difference whose seed count the paired reports give
+BOOTSTRAP_DRAWS = 10_000
 SECOND_VALIDATION_DATA = Path("data/validation2_keyframes")  # 20 more, for choices made on the first set
 SECOND_VALIDATION_SEED = VALIDATION_SEED + VALIDATION_DEMOS
 
@@ -66,6 +69,23 @@ def train_command(config: str | Path, data: Path, output_dir: Path, steps: int, 
     if seed is not None:
         cmd.append(f"--seed={seed}")
     return cmd + list(extra) + [f"--policy.{a}" for a in policy_args]
+
+
+def paired_difference(row: np.ndarray, baseline: np.ndarray, rng: np.random.Generator) -> dict:
+    """Mean difference in success points (row - baseline) over seeds x paired episodes, its 95% bootstrap interval
+    (seeds resampled, then episodes within each resampled seed), and the seeds a 5-point difference would need."""
+    diff = 100 * (row - baseline)  # (S, E) in points
+    s, e = diff.shape
+    seed_draw = rng.integers(0, s, size=(BOOTSTRAP_DRAWS, s))
+    episode_draw = rng.integers(0, e, size=(BOOTSTRAP_DRAWS, s, e))
+    boot = diff[seed_draw[..., None], episode_draw].mean(axis=(1, 2))
+    per_seed = diff.mean(1)
+    sd = float(per_seed.std(ddof=1)) if s > 1 else float("nan")
+    z = 1.959964 + 0.841621  # two-sided 5%, 80% power
+    needed = math.ceil((z * sd / SUMMARY_EFFECT_POINTS) ** 2) if s > 1 and sd > 0 else None
+    return {"mean_points": float(diff.mean()), "ci95": [float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))],
+            "per_seed_points": [float(x) for x in per_seed], "per_seed_sd_points": sd,
+            f"seeds_for_{SUMMARY_EFFECT_POINTS:g}_points": needed}
 
 
 def wilson(successes: int, n: int) -> tuple[float, float]:

@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.common import (
-    ROW_NAMES, check_trained_with, eval_command, run, train_command, training_recipe, wilson,
+    ROW_NAMES, check_trained_with, eval_command, paired_difference, run, train_command, training_recipe, wilson,
 )
 from lerobot_peract3d import schema
 
@@ -207,6 +207,29 @@ def summarize(cells: list[dict], args: argparse.Namespace) -> dict:
             total = sum(t["successes"] for t in entry["tasks"].values())
             n = sum(t["episodes"] for t in entry["tasks"].values())
             entry["wilson95"] = list(wilson(total, n))
+    return {"rows": out, "paired": paired(cells)}
+
+
+def paired(cells: list[dict]) -> dict:
+    """masked - PerAct at the step both evaluated, over the seeds both have, episodes paired by task and initial
+    state (or placement seed): per task and over all tasks (points, 95% bootstrap interval)."""
+    by = {(c["row"], c["seed"]): c for c in cells}
+    seeds = sorted(s for (r, s) in by if r == "masked" and ("PerAct", s) in by)
+    steps = sorted({st for s in seeds for st in by[("masked", s)]["steps"]} & {st for s in seeds for st in by[("PerAct", s)]["steps"]})
+    if not seeds or not steps:
+        return {}
+    step = steps[-1]
+
+    def matrix(row: str, tasks: list[str]) -> np.ndarray:  # (seeds, episodes) 0/1, episodes in a fixed order
+        def key(e):
+            return (e["task_name"], e["init_state"] if e.get("init_state") is not None else e["seed"])
+        return np.array([[float(e["success"]) for t in tasks
+                          for e in sorted(by[(row, s)]["steps"][step]["per_task"][t], key=key)] for s in seeds])
+
+    tasks = sorted(by[("masked", seeds[0])]["steps"][step]["per_task"])
+    rng = np.random.default_rng(0)
+    out = {"step": str(step), "seeds": seeds, "all": paired_difference(matrix("masked", tasks), matrix("PerAct", tasks), rng)}
+    out["tasks"] = {t: paired_difference(matrix("masked", [t]), matrix("PerAct", [t]), rng) for t in tasks}
     return out
 
 
@@ -214,7 +237,7 @@ def markdown(summary: dict, args: argparse.Namespace) -> str:
     protocol = (f"fresh placements from seed {args.first_seed} (validation)" if args.validate
                 else f"LIBERO's fixed initial states 0-{args.episodes - 1}")
     lines = [f"# LIBERO-Goal, {args.demos} scripted demos a task, {args.steps} steps, {protocol}", ""]
-    for row, by_step in summary.items():
+    for row, by_step in summary["rows"].items():
         for step, entry in by_step.items():
             tasks = sorted(entry["tasks"])
             lines += [f"## {ROW_NAMES.get(ROW_MODES[row], row)} (reconstruction {ROW_MODES[row]}), step {step}", "",
@@ -229,6 +252,14 @@ def markdown(summary: dict, args: argparse.Namespace) -> str:
             seeds = ", ".join(f"seed {s}: {v['success_pct']:.1f}" for s, v in entry["seeds"].items())
             lo, hi = entry["wilson95"]
             lines += ["", f"Average {entry['mean_pct']:.1f} % [{lo:.1f}-{hi:.1f}] ({seeds}).", ""]
+    if summary["paired"]:
+        p = summary["paired"]
+        lines += [f"## Paired difference, masked - PerAct (step {p['step']}, training seeds {p['seeds']}, the same "
+                  "episodes)", "", "| task | points [95% bootstrap] |", "|---|---|"]
+        for task, d in list(p["tasks"].items()) + [("**all tasks**", p["all"])]:
+            lo, hi = d["ci95"]
+            lines.append(f"| {task} | {d['mean_points']:+.1f} [{lo:+.1f}, {hi:+.1f}] |")
+        lines.append("")
     lines += ["## Published LIBERO-Goal figures (50 human demos a task, per-step actions, robosuite 1.4)", "",
               "| policy | success % | source |", "|---|---|---|"]
     lines += [f"| {name} | {pct} | {src} |" for name, (pct, src) in PUBLISHED.items()]
@@ -241,7 +272,7 @@ def plot(summary: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = [(row, step, entry) for row, by_step in summary.items() for step, entry in by_step.items()]
+    rows = [(row, step, entry) for row, by_step in summary["rows"].items() for step, entry in by_step.items()]
     if not rows:
         return
     tasks = sorted(rows[0][2]["tasks"])

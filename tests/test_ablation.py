@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from benchmarks import ablation
+from benchmarks import ablation, common
 from lerobot_peract3d.schema import CONDITIONS
 
 
@@ -19,16 +19,16 @@ def cell(setting: str, row: str, seed: int, successes_per_condition: int, episod
 def test_paired_difference_interval_and_seed_count():
     rng = np.random.default_rng(0)
     baseline = np.zeros((3, 60))
-    same = ablation.paired_difference(baseline, baseline, rng)
+    same = common.paired_difference(baseline, baseline, rng)
     assert same["mean_points"] == 0 and same["ci95"] == [0.0, 0.0] and same["seeds_for_5_points"] is None
     better = baseline.copy()
     better[:, :6] = 1  # +10 points on every seed
-    res = ablation.paired_difference(better, baseline, rng)
+    res = common.paired_difference(better, baseline, rng)
     assert res["mean_points"] == pytest.approx(10) and res["per_seed_points"] == pytest.approx([10, 10, 10])
     assert 0 < res["ci95"][0] <= 10 <= res["ci95"][1]  # episodes resampled: an interval around the mean
     spread = baseline.copy()
     spread[0, :12], spread[1, :6] = 1, 1  # per seed +20, +10, 0 points: sd 10
-    res = ablation.paired_difference(spread, baseline, rng)
+    res = common.paired_difference(spread, baseline, rng)
     assert res["per_seed_sd_points"] == pytest.approx(10)
     assert res["seeds_for_5_points"] == math.ceil(((1.959964 + 0.841621) * 10 / 5) ** 2)  # 32
     assert res["ci95"][0] < res["mean_points"] < res["ci95"][1]
@@ -123,3 +123,21 @@ def test_eta_counts_the_cells_left_jobs_at_a_time():
     assert ablation.eta_seconds([1800.0], left=2, jobs=2) == 1800.0
     assert ablation.eta_seconds([1200.0, 2400.0], left=3, jobs=2) == 2 * 1800.0
     assert ablation.eta_seconds([1800.0], left=3, jobs=1) == 3 * 1800.0
+
+
+def test_libero_paired_difference_pairs_episodes_by_initial_state():
+    from benchmarks import libero
+
+    def cell(row, wins, order):
+        eps = [{"task_name": "t", "init_state": i, "seed": None, "success": i in wins} for i in order]
+        return {"row": row, "seed": 1000, "train_seconds": 0.0,
+                "steps": {6000: {"eval_seconds": 0.0, "per_task": {"t": eps}}}}
+
+    # the same four initial states, logged in different orders, and both rows win on states 0 and 1: paired by
+    # state every difference is 0 (paired by log order they would be -100, -100, +100, +100)
+    cells = [cell("masked", {0, 1}, [2, 3, 0, 1]), cell("PerAct", {0, 1}, [0, 1, 2, 3])]
+    p = libero.paired(cells)
+    assert p["seeds"] == [1000] and p["step"] == "6000"
+    assert p["all"]["mean_points"] == 0.0 and p["all"]["ci95"] == [0.0, 0.0]
+    assert p["tasks"]["t"]["ci95"] == [0.0, 0.0]
+    assert libero.paired(cells[:1]) == {}  # nothing to pair
