@@ -69,7 +69,7 @@ def se3_augment(points: Tensor, action: Tensor, bounds, params: AugmentationPara
     yaw_sel = yaw[rows, first] * found  # (B,)
     rot = yaw_matrix(yaw_sel)  # (B, 3, 3)
     centre = pos[:, None, :]  # (B, 1, 3)
-    new_points = (points - centre) @ rot.transpose(1, 2) + centre + t_sel[:, None]  # (B, N, 3)
+    new_points = ((points - centre) @ rot.transpose(1, 2)).add_(centre).add_(t_sel[:, None])  # (B, N, 3)
     new_action = action.clone()
     new_action[:, ACTION_SLICES["position"]] = pos + t_sel
     new_action[:, ACTION_SLICES["quaternion"]] = quat_multiply(yaw_quaternion(yaw_sel), quat)
@@ -95,15 +95,17 @@ def color_augment(points: Tensor, colors: Tensor, bounds, params: AugmentationPa
     rows = apply.nonzero().flatten()  # (A,) the samples to recolour
     if rows.numel():
         if cells > 1:
-            ijk = ((points[rows] - lo) / params.color_cell_m).floor().long().clamp(min=0)
-            ijk = torch.minimum(ijk, per_axis - 1)  # (A, N, 3)
-            cell = (ijk[..., 0] * per_axis[1] + ijk[..., 1]) * per_axis[2] + ijk[..., 2]  # (A, N)
+            # cell indices as floats: exact small integers, half the memory traffic of int64
+            last = (per_axis - 1).to(points.dtype)
+            ijk = torch.minimum(((points[rows] - lo) / params.color_cell_m).floor_().clamp_(min=0), last)  # (A, N, 3)
+            cell = ((ijk[..., 0] * last[1].add(1) + ijk[..., 1]) * last[2].add(1) + ijk[..., 2]).long()  # (A, N)
         else:
             cell = torch.zeros(rows.numel(), points.shape[1], dtype=torch.long, device=dev)
         at = (cell + rows[:, None] * cells).flatten()  # (A N,) rows of the (B M, 3) tables
         g = gain.reshape(-1, 3).to(dt).index_select(0, at).reshape(rows.numel(), -1, 3)  # (A, N, 3)
         s = shift.reshape(-1, 3).to(dt).index_select(0, at).reshape(rows.numel(), -1, 3)
-        out[rows] = (g * (colors[rows] + 1) / 2 + s).clamp(0, 1) * 2 - 1
+        # g (c + 1) / 2 + s, clamped to [0, 1], back to [-1, 1]: the same operations, in place
+        out[rows] = g.mul_(colors[rows] + 1).div_(2).add_(s).clamp_(0, 1).mul_(2).sub_(1)
     return out
 
 
