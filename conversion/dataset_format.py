@@ -35,12 +35,13 @@ def dataset_metadata(root: Path) -> dict:
     if "schema" not in marker:
         raise SchemaError(f"{root} is not a peract3d dataset ({METADATA_FILE} is missing and its features carry "
                           f"no peract3d schema marker)")
-    selection = features.get(schema.IS_KEYFRAME_KEY, {}).get("info") or {}
-    action_info = features.get(schema.ACTION_KEY, {}).get("info") or {}
+    selection = (features.get(schema.IS_KEYFRAME_KEY, {}).get("info") or {} if schema.is_labeled(features)
+                 else {"frames": schema.UNLABELED_FRAMES})
+    where = schema.bounds_info(features)
     return {"schema": marker["schema"], "version": marker.get("schema_version"),
-            "source": action_info.get("source", schema.SOURCE_ROBOSUITE),
+            "source": where.get("source", schema.SOURCE_ROBOSUITE),
             "frames": selection.get("frames", "all"), "every": selection.get("every"),
-            "workspace_bounds": action_info.get(schema.SCENE_BOUNDS_INFO, list(schema.WORKSPACE_BOUNDS)),
+            "workspace_bounds": where.get(schema.SCENE_BOUNDS_INFO, list(schema.WORKSPACE_BOUNDS)),
             "cameras": cameras, "rgb_video": features.get(schema.rgb_key(cameras[0]), {}).get("dtype") == "video"}
 
 
@@ -75,7 +76,8 @@ def check_schema(root: Path) -> None:
     if meta["source"] not in schema.SOURCES:
         raise SchemaError(f"{root} has source {meta['source']!r}; expected one of {schema.SOURCES}")
     info = json.loads((root / "meta" / "info.json").read_text())
-    expected = {k: ft for k, ft in schema.dataset_features(use_videos=meta.get("rgb_video", False),
+    frames = schema.UNLABELED_FRAMES if meta.get("frames") == schema.UNLABELED_FRAMES else "all"
+    expected = {k: ft for k, ft in schema.dataset_features(use_videos=meta.get("rgb_video", False), frames=frames,
                                                            cameras=dataset_cameras(root), source=meta["source"]).items()
                 if schema.FEATURES_SINCE.get(k, 0) <= version}
     missing = sorted(set(expected) - set(info.get("features", {})))

@@ -5,8 +5,12 @@ keyframes).
         --condition open_drawer --drawer random --seed 0 [--frames keyframes --every 10]
     python -m conversion.record --world libero --repo-id local/libero_goal --root data/libero_goal --episodes 5 \\
         --suite libero_goal --task all --seed 0 --frames keyframes --every 10
+    python -m conversion.record --world drawer --unlabeled --poses 5 --repo-id local/drawer_unlabeled \\
+        --root data/drawer_unlabeled --episodes 200 --seed 20000     # frames for pretraining: no expert, no actions
 
-Only successful demos are saved; failed attempts are counted and reported. Episodes come in groups (the drawer
+With --unlabeled no expert runs: each episode is a placement with the arm moved to --poses sampled poses
+(sim/explore.py), one frame at the start and one at rest at each pose, and the dataset has no action column.
+Otherwise only successful demos are saved; failed attempts are counted and reported. Episodes come in groups (the drawer
 world: one; LIBERO: one per task, `--episodes` each), each group's seeds counting up from `--seed`. Each episode
 is simulated in memory, its kept frames rendered from the simulator's saved states, staged as its own small
 dataset and committed into --root with LeRobot's packing at the end of the run (conversion/write_path.py): a
@@ -27,7 +31,7 @@ from tqdm import tqdm
 
 from conversion.write_path import (
     FRAME_MODES, KEYFRAME_MODES, DatasetSpec, DatasetWriter, KeptFrames, TargetError, add_push_args, camera_columns,
-    dataset_metadata_for, episode_rows, push, resolve_target,
+    dataset_metadata_for, episode_rows, push, resolve_target, unlabeled_rows,
 )
 from lerobot_peract3d import schema
 
@@ -65,6 +69,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--every", type=int, default=10,
                     help="with --frames keyframes(-en-route): also keep every N-th frame (PerAct's demo augmentation)")
     ap.add_argument("--video", action="store_true", help="store RGB as video (depth stays lossless float32 images)")
+    ap.add_argument("--unlabeled", action="store_true",
+                    help="no expert: each episode is a placement with the arm at --poses sampled poses, and the "
+                         "dataset has no action (for reconstruction pretraining)")
+    ap.add_argument("--poses", type=int, default=5, help="with --unlabeled: sampled arm poses per placement")
     add_push_args(ap)
     world_flags = {}
     for world in WORLDS:
@@ -93,6 +101,11 @@ def check_args(args: argparse.Namespace):
         raise RecordError(f"--seed must be in [0, {schema.EVAL_SEED_OFFSET}): seeds from {schema.EVAL_SEED_OFFSET} on are evaluation's")
     if args.every < 1:
         raise RecordError(f"--every must be at least 1, got {args.every}")
+    if args.unlabeled and args.frames != "all":
+        raise RecordError(f"--frames {args.frames} selects an expert demo's frames; --unlabeled keeps one frame per "
+                          f"pose and has no keyframes: drop --frames")
+    if args.poses < 1:
+        raise RecordError(f"--poses must be at least 1, got {args.poses}")
     args.root = resolve_target(args.repo_id, args.root, args.resume)
     return recording
 
@@ -108,14 +121,18 @@ def kept_frames(demo, frames: str, every: int) -> KeptFrames:
 
 
 def dataset_spec(args: argparse.Namespace, recording) -> DatasetSpec:
-    every = args.every if args.frames in KEYFRAME_MODES else None
-    features = schema.dataset_features(args.video, args.frames, every, cameras=recording.camera_sizes(),
+    frames = schema.UNLABELED_FRAMES if args.unlabeled else args.frames
+    every = args.every if frames in KEYFRAME_MODES else None
+    features = schema.dataset_features(args.video, frames, every, cameras=recording.camera_sizes(),
                                        scene_bounds=recording.scene_bounds, source=recording.source)
-    metadata = dataset_metadata_for(recording.source, args.frames, every, recording.cameras, recording.scene_bounds,
-                                    args.video, **recording.metadata())
+    extra, must_match = recording.metadata(), recording.resume_must_match()
+    if args.unlabeled:
+        extra, must_match = {**extra, "poses_per_scene": args.poses}, {**must_match, "poses_per_scene": "--poses"}
+    metadata = dataset_metadata_for(recording.source, frames, every, recording.cameras, recording.scene_bounds,
+                                    args.video, **extra)
     return DatasetSpec(repo_id=args.repo_id, root=args.root, features=features, fps=schema.FPS,
                        robot_type=recording.robot_type, use_videos=args.video, metadata=metadata,
-                       resume_must_match=recording.resume_must_match())
+                       resume_must_match=must_match)
 
 
 def demo_rows(demo, kept: KeptFrames, frames: dict, labels: dict[str, int]) -> list[dict]:
@@ -133,6 +150,17 @@ def demo_rows(demo, kept: KeptFrames, frames: dict, labels: dict[str, int]) -> l
     return episode_rows(kept, demo.instruction, columns, labels)
 
 
+def exploration_rows(exploration, frames: dict, labels: dict[str, int]) -> list[dict]:
+    """The dataset rows of one placement's unlabeled frames (sim.explore.Exploration): no action, no keyframes."""
+    def columns(i: int) -> dict:
+        row = {schema.STATE_KEY: exploration.states[i], schema.SIM_TIME_KEY: exploration.sim_time_s[i:i + 1]}
+        for cam, f in frames[i].items():
+            row.update(camera_columns(cam, f.rgb, f.depth, f.intrinsics, f.extrinsics))
+        return row
+
+    return unlabeled_rows(list(range(exploration.num_frames)), exploration.instruction, columns, labels)
+
+
 def record(args: argparse.Namespace) -> dict:
     recording = check_args(args)
     start = time.perf_counter()
@@ -140,7 +168,8 @@ def record(args: argparse.Namespace) -> dict:
         done = recorded_seeds(args.root, recording.groups()) if args.resume else {}
         attempts, failed = _record(args, recording, writer, done)
     seconds = time.perf_counter() - start
-    print(f"recorded {writer.episodes} episodes ({attempts} expert attempts, {failed} failed), {writer.frames} "
+    kind = "unlabeled placements (no expert)" if args.unlabeled else f"episodes ({attempts} expert attempts, {failed} failed)"
+    print(f"recorded {writer.episodes} {kind}, {writer.frames} "
           f"frames, {seconds:.1f} s, {writer.frames / max(seconds, 1e-9):.1f} frames/s -> {args.root}")
     return {"episodes": writer.episodes, "attempts": attempts, "failed": failed, "frames": writer.frames,
             "seconds": round(seconds, 1), "root": str(args.root)}
@@ -162,6 +191,7 @@ def recorded_seeds(root: Path, groups: dict[str, dict[str, int]]) -> dict[str, l
 def _record(args: argparse.Namespace, recording, writer: DatasetWriter, done: dict[str, list[int]]) -> tuple[int, int]:
     """Record each group's episodes; returns (expert attempts, failed attempts)."""
     from lerobot_peract3d.sim.demo import record_demo, render_demo_frames
+    from lerobot_peract3d.sim.explore import explore
 
     groups = recording.groups()
     world = None
@@ -177,6 +207,14 @@ def _record(args: argparse.Namespace, recording, writer: DatasetWriter, done: di
                                        f"of {group}; giving up")
                 episode = recording.episode(group, seed)
                 world = world or recording.make_world(episode)
+                if args.unlabeled:
+                    exploration = explore(world, episode, seed, args.poses)
+                    frames = render_demo_frames(world, exploration, range(exploration.num_frames))
+                    writer.write(exploration_rows(exploration, frames, recording.labels(episode)))
+                    seed += 1
+                    recorded += 1
+                    bar.update(1)
+                    continue
                 demo = record_demo(world, episode, recording.expert(episode))
                 attempts += 1
                 group_attempts += 1

@@ -301,10 +301,19 @@ def episode_rows(kept: KeptFrames, task: str, frame_columns: Callable[[int], dic
                  on_row: Callable[[], None] | None = None) -> list[dict]:
     """The dataset rows of one episode's kept frames: `frame_columns(t)` gives frame t's state, action, cameras and
     any other per-frame columns; the keyframe bookkeeping, the episode's labels and the task are added here."""
+    rows = unlabeled_rows(kept.frames, task, frame_columns, labels, on_row)
+    for row, next_row, is_kf in zip(rows, kept.next_row, kept.is_keyframe):
+        row[schema.IS_KEYFRAME_KEY] = np.array([int(is_kf)], np.int64)
+        row[schema.NEXT_KEYFRAME_KEY] = np.array([next_row], np.int64)
+    return rows
+
+
+def unlabeled_rows(frames: list[int], task: str, frame_columns: Callable[[int], dict], labels: dict[str, int],
+                   on_row: Callable[[], None] | None = None) -> list[dict]:
+    """The rows of `frames` with the episode's labels and task added (an unlabeled dataset's whole rows)."""
     rows = []
-    for t, next_row, is_kf in zip(kept.frames, kept.next_row, kept.is_keyframe):
-        row = {**frame_columns(t), schema.IS_KEYFRAME_KEY: np.array([int(is_kf)], np.int64),
-               schema.NEXT_KEYFRAME_KEY: np.array([next_row], np.int64), "task": task}
+    for t in frames:
+        row = {**frame_columns(t), "task": task}
         for key, value in labels.items():
             row[key] = np.array([value], np.int64)
         rows.append(row)

@@ -19,11 +19,13 @@ from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 from lerobot_peract3d import schema
 
 RECONSTRUCTION_MODES = ("none", "full", "masked")
+OBJECTIVES = ("policy", "pretrain")
 MASK_SCOPES = ("input", "encoder", "reconstruction")
 INFERENCE_SHIFTS = (1, 3, 5)  # select_action's copies of the scene: odd, so the median is one of them
 MAX_TRANSLATION_WINDOW_CM = 15.0  # 3 patches: the window reads the inference_patches candidates only
 # the fields with a set of values, and those with a range: (low, high, "[]" closed or "()" open at each end)
-_CHOICES = {"reconstruction": RECONSTRUCTION_MODES, "mask_scope": MASK_SCOPES, "n_obs_steps": (1,),  # the current frame
+_CHOICES = {"reconstruction": RECONSTRUCTION_MODES, "objective": OBJECTIVES, "mask_scope": MASK_SCOPES,
+            "n_obs_steps": (1,),  # the current frame
             "inference_shifts": INFERENCE_SHIFTS, "depth_unit": (None, *schema.DEPTH_UNITS)}
 _RANGES = {"inference_patches": (1, float("inf"), "[)"), "local_readout_dim": (1, float("inf"), "[)"),
            "translation_window_cm": (0.0, MAX_TRANSLATION_WINDOW_CM, "[]"), "aug_color_prob": (0.0, 1.0, "[]"),
@@ -87,6 +89,10 @@ class PerAct3DConfig(PreTrainedConfig):
         translation_window_cm: select_action's translation is the probability-weighted mean of the candidate
             voxels within this radius (cm) of the most likely one, per copy; 0: that voxel's centre (PerAct;
             6: docs/results/translation_window.md).
+        objective: "policy": the action losses plus `reconstruction`'s, on a dataset with keyframe actions.
+            "pretrain": `reconstruction`'s losses alone ("full" or "masked"), on any RGB-D dataset with calibration,
+            unlabeled ones included; the action heads are not run and learn nothing, so such a checkpoint refuses
+            `select_action` until it is fine-tuned with --policy.path=<it> --policy.objective=policy.
         reconstruction: "none" (PerAct), "full" or "masked" (the paper's rows).
         mask_ratio: fraction of patches hidden on a masked sample (paper: 0.8).
         mask_sample_fraction: fraction of a batch's samples that are masked (paper: 0.5).
@@ -163,6 +169,7 @@ class PerAct3DConfig(PreTrainedConfig):
     translation_window_cm: float = 6.0
 
     # objectives
+    objective: str = "policy"
     reconstruction: str = "masked"
     mask_ratio: float = 0.8
     mask_sample_fraction: float = 0.5
@@ -204,6 +211,9 @@ class PerAct3DConfig(PreTrainedConfig):
             value = getattr(self, name)
             if value is not None and not _within(value, lo, hi, ends):
                 raise ValueError(f"{name} must be in {ends[0]}{lo}, {hi}{ends[1]}; got {value}")
+        if self.objective == "pretrain" and self.reconstruction == "none":
+            raise ValueError('objective="pretrain" trains the reconstruction alone: set reconstruction to "masked" '
+                             'or "full"')
         if self.voxel_size % self.patch_size:
             raise ValueError(f"voxel_size {self.voxel_size} must be a multiple of patch_size {self.patch_size}")
         if self.scene_bounds is not None:

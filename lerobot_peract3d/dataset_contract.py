@@ -50,7 +50,9 @@ def check_features(config) -> None:
     missing = [k for k in config.required_input_keys() if k not in have]
     if missing:
         raise ValueError(f"peract3d needs input features {missing}, missing from the dataset/env features "
-                         f"(have {sorted(have)}); cameras with all four: {schema.rgbd_cameras(have)}")
+                         f"(have {sorted(have)}); cameras with all four: {schema.rgbd_cameras(have)}. The policy "
+                         f"fuses cameras {config.cameras} (a checkpoint's, when fine-tuning): any set of the "
+                         f"dataset's cameras trains the same network, so pass --policy.cameras='[...]' to choose")
     for cam in config.cameras:
         for key, n in ((schema.intrinsics_key(cam), 9), (schema.extrinsics_key(cam), 16)):
             shape = tuple(have[key].shape)
@@ -67,9 +69,17 @@ def check_features(config) -> None:
 
 
 def adopt_dataset(config, dataset_meta) -> None:
-    """Take the scene bounds, the depth unit and the instructions from a LeRobot dataset's metadata, where not set.
+    """Take the scene bounds and the depth unit from a LeRobot dataset's metadata where not set, and its
+    instructions.
     A set value that contradicts the dataset is refused: other bounds than the dataset records (a checkpoint of
-    another world or workspace: its grid would span another box), another depth unit (read 1000x off)."""
+    another world or workspace: its grid would span another box), another depth unit (read 1000x off). Actions
+    are fitted on a labeled dataset only."""
+    if config.objective == "policy" and not schema.is_labeled(dataset_meta.features):
+        raise DatasetContractError(
+            f"the dataset at {getattr(dataset_meta, 'root', '?')} is unlabeled (no {schema.ACTION_KEY!r} feature; its "
+            f"frames: {schema.UNLABELED_MEANING}), so no action can be fitted on it. Pretrain its reconstruction with "
+            f"--policy.objective=pretrain (configs/pretrain_drawer.json), then fine-tune on a labeled dataset with "
+            f"--policy.path=<pretraining>/checkpoints/last/pretrained_model --policy.objective=policy")
     if config.scene_bounds is None:
         config.scene_bounds = dataset_scene_bounds(dataset_meta.features)
     elif recorded_scene_bounds(dataset_meta.features) not in (None, list(config.scene_bounds)):
@@ -79,8 +89,7 @@ def adopt_dataset(config, dataset_meta) -> None:
             f"would voxelize the wrong box. Drop --policy.scene_bounds, or record or import the dataset with the "
             f"bounds you want (its instructions: {sorted(dataset_instructions(dataset_meta))[:5]}; the policy's: "
             f"{(config.instructions or [])[:5]})")
-    if config.instructions is None:
-        config.instructions = dataset_instructions(dataset_meta)
+    config.instructions = dataset_instructions(dataset_meta)  # a fine-tuned checkpoint's are its new dataset's
     unit = reader_depth_unit(dataset_meta, [schema.depth_key(cam) for cam in config.resolved_cameras()])
     if config.depth_unit is not None and config.depth_unit != unit:
         raise ValueError(f"depth_unit={config.depth_unit!r} (from --policy.depth_unit or a checkpoint's config), "
@@ -91,17 +100,17 @@ def adopt_dataset(config, dataset_meta) -> None:
 
 def dataset_scene_bounds(features: dict) -> list[float]:
     """The workspace a dataset records in its action feature's info."""
-    info = (features.get(schema.ACTION_KEY) or {}).get("info") or {}
-    bounds = info.get(schema.SCENE_BOUNDS_INFO)
+    where = schema.ACTION_KEY if schema.is_labeled(features) else schema.STATE_KEY
+    bounds = schema.bounds_info(features).get(schema.SCENE_BOUNDS_INFO)
     if bounds is None and _recorder_schema_version(features) in (1, 2):
         return list(schema.WORKSPACE_BOUNDS)  # the recorder's fixed workspace, before datasets recorded it
     if bounds is None:
         raise DatasetContractError(
-            f"the dataset records no scene bounds (features[{schema.ACTION_KEY!r}]['info'][{schema.SCENE_BOUNDS_INFO!r}] "
+            f"the dataset records no scene bounds (features[{where!r}]['info'][{schema.SCENE_BOUNDS_INFO!r}] "
             f"in meta/info.json): add them there as [x_min, y_min, z_min, x_max, y_max, z_max] in world metres, or "
             f"pass --policy.scene_bounds='[...]'")
     try:
-        return schema.check_scene_bounds(bounds, f"features[{schema.ACTION_KEY!r}]['info'][{schema.SCENE_BOUNDS_INFO!r}]")
+        return schema.check_scene_bounds(bounds, f"features[{where!r}]['info'][{schema.SCENE_BOUNDS_INFO!r}]")
     except ValueError as e:
         raise DatasetContractError(str(e)) from None
 

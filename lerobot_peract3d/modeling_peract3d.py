@@ -74,9 +74,21 @@ class PerAct3DPolicy(PreTrainedPolicy):
 
     @classmethod
     def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
-        """Always strict: weights that do not match config.json would leave layers silently random."""
+        """Always strict: weights that do not match config.json would leave layers silently random. The config
+        includes any --policy override (fine-tuning on another grid, say): a weight of another shape is named."""
         from lerobot.utils.device_utils import resolve_safetensors_device
+        from safetensors import safe_open
         from safetensors.torch import load_model
+
+        with safe_open(model_file, "pt") as f:
+            stored = {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}
+        own = {k: tuple(v.shape) for k, v in model.state_dict().items()}
+        reshaped = sorted(k for k in stored.keys() & own.keys() if stored[k] != own[k])
+        if reshaped:
+            k = reshaped[0]
+            raise ValueError(f"{model_file} does not match its config.json: {len(reshaped)} weights of another shape, "
+                             f"e.g. {k} is {stored[k]} in the file and {own[k]} for the config's sizes; the grid "
+                             f"(voxel_size, patch_size) and network sizes must be those the checkpoint was trained with")
 
         missing, unexpected = load_model(model, model_file, strict=False,
                                          device=resolve_safetensors_device(map_location))
@@ -113,6 +125,7 @@ class PerAct3DPolicy(PreTrainedPolicy):
         With inference_shifts S > 1 the S copies of the scene run as one batch: a sub-patch shift changes which
         patch and offset a point falls in, so the copies err differently, and their median translation drops
         a copy's outlier (measured on the validation demos: docs/results/inference_shifts.md)."""
+        self._check_acts()
         points, colors, valid, proprio, tasks = self._observation(batch)
         s = self.config.inference_shifts
         shifts = view_shifts(s, self.voxelizer.voxel_edge_m(), self.config.patch_size).to(points)  # (S, 3) metres
@@ -146,6 +159,8 @@ class PerAct3DPolicy(PreTrainedPolicy):
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
         """The training loss (PerAct's action terms, plus reconstruction) and its parts, as LeRobot logs them."""
         cfg = self.config
+        if cfg.objective == "pretrain":
+            return self._pretraining_loss(batch)
         points, colors, valid, proprio, tasks = self._observation(batch)
         action = self._training_action(batch, points.device)
         if self.training and cfg.augment:
@@ -171,11 +186,43 @@ class PerAct3DPolicy(PreTrainedPolicy):
             info.update(self._training_metrics(out, vox, hidden, target, target_patch, target_offset))
         return loss, info
 
+    def _pretraining_loss(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
+        """objective "pretrain": the reconstruction terms alone, from the encoder and the patch queries; no action
+        is read, so the batch may come from an unlabeled dataset. Augmentation turns the scene about the
+        workspace's centre (there is no keyframe to turn it about)."""
+        cfg = self.config
+        points, colors, valid, proprio, tasks = self._observation(batch)
+        if self.training and cfg.augment:
+            points, colors, proprio, _ = self._augment(points, colors, proprio, None)
+        vox = self.voxelizer(points, colors, valid)
+        hidden = None
+        if self.training and cfg.reconstruction == "masked":
+            hidden = random_patch_mask(vox.batch_size, vox.num_patches, cfg.mask_ratio, cfg.mask_sample_fraction,
+                                       device=points.device)
+        out = self.model.reconstruction(self._network_input(vox, hidden, proprio, tasks),
+                                        torch.arange(vox.patch_id.numel(), device=points.device))
+        terms = self._reconstruction_terms(out, vox)
+        loss = cfg.occupancy_loss_weight * terms["occupancy"] + cfg.rgb_loss_weight * terms["rgb"]
+        with torch.no_grad():
+            info = {k: float(v) for k, v in terms.items()}
+            info.update(self._reconstruction_metrics(out, vox))
+            if hidden is not None:
+                info["masked_samples"] = float(hidden.any(-1).float().mean())
+        return loss, info
+
+    def _check_acts(self) -> None:
+        if self.config.objective == "pretrain":
+            raise RuntimeError(
+                "this policy was pretrained (objective='pretrain'): it learned the reconstruction only, and its action "
+                "heads are untrained. Fine-tune it on a labeled dataset first: lerobot-train --policy.path=<this "
+                "checkpoint> --policy.objective=policy --dataset.repo_id=... --dataset.root=...")
+
     # ---------------------------------------------------------------- internals
     def _training_action(self, batch: dict, device) -> Tensor:
         """The batch's next-keyframe action as (B, 9), checked."""
         if schema.ACTION_KEY not in batch:
-            raise KeyError(f"training batch has no {schema.ACTION_KEY!r} (the next keyframe action)")
+            raise KeyError(f"training batch has no {schema.ACTION_KEY!r} (the next keyframe action); an unlabeled "
+                           f"dataset trains with --policy.objective=pretrain only")
         action = batch[schema.ACTION_KEY].to(device, torch.float32)
         if action.dim() == 3 and action.shape[1] == 1:  # (B, 1, 9) if someone asks for delta indices [0]
             action = action[:, 0]
@@ -184,10 +231,16 @@ class PerAct3DPolicy(PreTrainedPolicy):
         self.codec.check(action)
         return action
 
-    def _augment(self, points: Tensor, colors: Tensor, proprio: Tensor, action: Tensor):
-        """PerAct's SE(3) augmentation of the scene and its action together, then colour and finger augmentation."""
+    def _augment(self, points: Tensor, colors: Tensor, proprio: Tensor, action: Tensor | None):
+        """PerAct's SE(3) augmentation of the scene and its action together, then colour and finger augmentation.
+        Without an action (pretraining) the scene turns about the workspace's centre."""
         cfg = self.config
-        points, action = se3_augment(points, action, cfg.scene_bounds, self.aug_params)
+        if action is None:
+            centre = torch.tensor(cfg.scene_bounds, dtype=points.dtype, device=points.device).view(2, 3).mean(0)
+            pivot = torch.cat([centre, centre.new_tensor([0.0, 0.0, 0.0, 1.0, 1.0, 0.0])]).expand(points.shape[0], -1)
+            points, _ = se3_augment(points, pivot, cfg.scene_bounds, self.aug_params)
+        else:
+            points, action = se3_augment(points, action, cfg.scene_bounds, self.aug_params)
         if cfg.aug_color_prob > 0:
             colors = color_augment(points, colors, cfg.scene_bounds, self.aug_params)
         if cfg.aug_finger_m > 0:
@@ -216,11 +269,16 @@ class PerAct3DPolicy(PreTrainedPolicy):
         if scale != 1.0:
             terms = {k: v * scale for k, v in terms.items()}
         if cfg.reconstruction != "none":
-            w = cfg.occupancy_class_weight
-            terms["occupancy"] = occupancy_loss(out.occupancy_patch, vox.patch_occupied, out.occupancy_voxel,
-                                                vox.voxel_occupied, cfg.patch_occupancy_class_weight, w)
-            terms["rgb"] = rgb_loss(out.rgb, vox.voxel_rgb, vox.voxel_occupied, w)
+            terms.update(self._reconstruction_terms(out, vox))
         return terms
+
+    def _reconstruction_terms(self, out, vox: VoxelBatch) -> dict[str, Tensor]:
+        """Eq. 1 (occupancy, both levels) and eq. 2 (RGB) over every patch row."""
+        cfg = self.config
+        w = cfg.occupancy_class_weight
+        return {"occupancy": occupancy_loss(out.occupancy_patch, vox.patch_occupied, out.occupancy_voxel,
+                                            vox.voxel_occupied, cfg.patch_occupancy_class_weight, w),
+                "rgb": rgb_loss(out.rgb, vox.voxel_rgb, vox.voxel_occupied, w)}
 
     def _training_metrics(self, out, vox: VoxelBatch, hidden: Tensor | None, target, target_patch: Tensor,
                           target_offset: Tensor) -> dict[str, float]:
@@ -234,26 +292,36 @@ class PerAct3DPolicy(PreTrainedPolicy):
             "occupied_patches_per_sample": float(vox.patch_occupied.sum()) / vox.batch_size,
         }
         if self.config.reconstruction != "none":
-            pred, true = out.occupancy_patch > 0, vox.patch_occupied
-            info["patch_occupancy_iou"] = float((pred & true).sum() / (pred | true).sum().clamp(min=1))
-            pred, true = out.occupancy_voxel > 0, vox.voxel_occupied
-            info["voxel_occupancy_iou"] = float((pred & true).sum() / (pred | true).sum().clamp(min=1))
+            info.update(self._reconstruction_metrics(out, vox))
         if hidden is not None:
             info["masked_samples"] = float(hidden.any(-1).float().mean())
+        return info
+
+    @staticmethod
+    def _reconstruction_metrics(out, vox: VoxelBatch) -> dict[str, float]:
+        """Occupancy IoUs at both levels, for LeRobot's training log."""
+        pred, true = out.occupancy_patch > 0, vox.patch_occupied
+        info = {"patch_occupancy_iou": float((pred & true).sum() / (pred | true).sum().clamp(min=1))}
+        pred, true = out.occupancy_voxel > 0, vox.voxel_occupied
+        info["voxel_occupancy_iou"] = float((pred & true).sum() / (pred | true).sum().clamp(min=1))
         return info
 
     def _run_network(self, vox: VoxelBatch, hidden: Tensor | None, proprio: Tensor, tasks: list[str], *,
                      offset_patch: Tensor | None, recon: bool, top_patches: int | None = None):
         """The network on a voxelized batch: the encoder sees the occupied rows not hidden; with `recon`, every
         row is reconstructed and the patch occupancy returned."""
+        recon_rows = torch.arange(vox.patch_id.numel(), device=proprio.device) if recon else None
+        return self.model(self._network_input(vox, hidden, proprio, tasks), offset_patch=offset_patch,
+                          top_patches=top_patches, occupancy=recon, recon_rows=recon_rows)
+
+    @staticmethod
+    def _network_input(vox: VoxelBatch, hidden: Tensor | None, proprio: Tensor, tasks: list[str]) -> NetworkInput:
+        """The network's input: the encoder sees the occupied rows not hidden."""
         visible = vox.patch_occupied[vox.patch_sample, vox.patch_id]  # (V,) all True but in with_every_patch()
         if hidden is not None:
             visible = visible & ~hidden[vox.patch_sample, vox.patch_id]
-        recon_rows = torch.arange(vox.patch_id.numel(), device=proprio.device) if recon else None
-        inputs = NetworkInput(patch_features=vox.patch_features, patch_sample=vox.patch_sample, patch_id=vox.patch_id,
-                              visible=visible, hidden=hidden, proprio=proprio, texts=tasks)
-        return self.model(inputs, offset_patch=offset_patch, top_patches=top_patches, occupancy=recon,
-                          recon_rows=recon_rows)
+        return NetworkInput(patch_features=vox.patch_features, patch_sample=vox.patch_sample, patch_id=vox.patch_id,
+                            visible=visible, hidden=hidden, proprio=proprio, texts=tasks)
 
     def _observation(self, batch: dict) -> tuple[Tensor, Tensor, Tensor, Tensor, list[str]]:
         obs = batch_to_points(batch, self.config, next(self.parameters()).device)

@@ -89,6 +89,8 @@ class NetworkConfig:
 
 @dataclass
 class NetworkOutput:
+    """The action outputs are None from `reconstruction` (pretraining's pass)."""
+
     translation_patch: Tensor  # (B, P^3) patch logits
     translation_offset: Tensor  # (B, p^3) at a given `offset_patch`, else (B, K, p^3) at `offset_patches`
     rotation: Tensor  # (B, 3, bins)
@@ -442,9 +444,7 @@ class PerAct3DNetwork(nn.Module):
             local = h[torch.arange(b, device=dev), best // offsets.shape[-1]]  # (B, hidden)
         occ_voxel = rgb = None
         if recon_rows is not None:
-            recon_features = self.refined_features(enc, dec, patch_sample[recon_rows], patch_id[recon_rows])  # (R, d)
-            occ_voxel = self.occupancy_head(recon_features)  # (R, p^3)
-            rgb = torch.tanh(self.rgb_head(recon_features)).reshape(recon_rows.numel(), self.cfg.patch**3, 3)
+            occ_voxel, rgb = self.reconstruct_rows(enc, dec, patch_sample[recon_rows], patch_id[recon_rows])
         out = self.action_mlp(torch.cat([enc.cond, local, loc.pooled], -1))  # (B, 3 * bins + 4)
         nb = self.cfg.rotation_bins
         return NetworkOutput(
@@ -454,6 +454,20 @@ class PerAct3DNetwork(nn.Module):
             occupancy_voxel=occ_voxel, rgb=rgb, offset_patches=candidates, candidate_log_probs=lp,
             best_candidate=best,
         )
+
+    def reconstruction(self, x: NetworkInput, recon_rows: Tensor) -> NetworkOutput:
+        """Pretraining's pass: the encoder, the patch queries and the per-voxel reconstruction of `recon_rows`;
+        no local decoder and no action heads (their outputs are None)."""
+        enc = self.encode(x)
+        dec = self.query_latents(enc, x.patch_sample, x.patch_id, x.hidden, True)
+        occ_voxel, rgb = self.reconstruct_rows(enc, dec, x.patch_sample[recon_rows], x.patch_id[recon_rows])
+        return NetworkOutput(translation_patch=None, translation_offset=None, rotation=None, gripper=None,
+                             collision=None, occupancy_patch=dec.occupancy_logits, occupancy_voxel=occ_voxel, rgb=rgb)
+
+    def reconstruct_rows(self, enc: Encoded, dec: Decoded, samples: Tensor, patches: Tensor) -> tuple[Tensor, Tensor]:
+        """Occupancy logits (R, p^3) and RGB (R, p^3, 3) in (-1, 1) of the given (sample, patch) rows."""
+        features = self.refined_features(enc, dec, samples, patches)  # (R, d)
+        return self.occupancy_head(features), torch.tanh(self.rgb_head(features)).reshape(-1, self.cfg.patch**3, 3)
 
     def refined_features(self, enc: Encoded, dec: Decoded, samples: Tensor, patches: Tensor) -> Tensor:
         """Decoded + refined features (R, d) of the given (sample, patch) rows, sorted by sample: the input of the

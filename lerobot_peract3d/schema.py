@@ -134,6 +134,24 @@ SCENE_BOUNDS_KEY = "observation.scene_bounds"
 DEPTH_UNITS: dict[str, float] = {"m": 1.0, "mm": 1e-3}  # metres per unit
 SCENE_BOUNDS_INFO = "scene_bounds"  # the action feature's info entry that records the workspace
 
+# An unlabeled dataset (frames for self-supervised reconstruction, no expert): its frames mode, and the entry of
+# its state feature's info that says so. It has no action column: nothing in it can be read as an action label.
+UNLABELED_FRAMES = "unlabeled"
+LABELS_INFO = "labels"
+UNLABELED_MEANING = "scenes with the arm at sampled poses: no expert, no action"
+
+
+def is_labeled(features: dict) -> bool:
+    """Whether a dataset's (or policy's) features carry the keyframe action."""
+    return ACTION_KEY in features
+
+
+def bounds_info(features: dict) -> dict:
+    """The info that records a dataset's scene bounds and source: its action feature's, or an unlabeled
+    dataset's state feature's."""
+    key = ACTION_KEY if is_labeled(features) else STATE_KEY
+    return (features.get(key) or {}).get("info") or {}
+
 # observation.state layout (11 floats)
 STATE_NAMES: tuple[str, ...] = (
     "eef_x", "eef_y", "eef_z",
@@ -211,7 +229,8 @@ def dataset_features(use_videos: bool = False, frames: str = "all", every: int |
                      cameras: dict[str, tuple[int, int]] | None = None,
                      scene_bounds=WORKSPACE_BOUNDS, source: str = SOURCE_ROBOSUITE) -> dict[str, dict]:
     """LeRobotDataset v3 feature spec of a peract3d dataset: the cameras (default: the recorder's rig), state,
-    next-keyframe action, keyframe bookkeeping and the source's per-episode labels.
+    next-keyframe action, keyframe bookkeeping and the source's per-episode labels. With frames UNLABELED_FRAMES:
+    no action, keyframe or controller column at all (the state's info then records the bounds and source).
 
     The calibration convention, our schema's name, the scene bounds and the frame selection ride in the features'
     `info`, which LeRobot's own tools (lerobot-edit-dataset, aggregate) carry over into the datasets they write,
@@ -220,17 +239,22 @@ def dataset_features(use_videos: bool = False, frames: str = "all", every: int |
         raise ValueError(f"unknown source {source!r}; expected one of {SOURCES}")
     feats = camera_features(default_cameras() if cameras is None else cameras, use_videos)
     feats[STATE_KEY] = {"dtype": "float32", "shape": (STATE_DIM,), "names": list(STATE_NAMES)}
-    feats[ACTION_KEY] = {"dtype": "float32", "shape": (ACTION_DIM,), "names": list(ACTION_NAMES),
-                         "info": {"frame": "world, metres; xyzw quaternion",
-                                  SCENE_BOUNDS_INFO: [float(x) for x in scene_bounds], "source": source}}
-    feats[IS_KEYFRAME_KEY] = {"dtype": "int64", "shape": (1,), "names": None,
-                              "info": {"frames": frames, "every": every if frames != "all" else None}}
-    feats[NEXT_KEYFRAME_KEY] = {"dtype": "int64", "shape": (1,), "names": None}
+    where = {SCENE_BOUNDS_INFO: [float(x) for x in scene_bounds], "source": source}
+    if frames == UNLABELED_FRAMES:
+        feats[STATE_KEY]["info"] = {**where, LABELS_INFO: "none", "frames": UNLABELED_MEANING}
+    else:
+        feats[ACTION_KEY] = {"dtype": "float32", "shape": (ACTION_DIM,), "names": list(ACTION_NAMES),
+                             "info": {"frame": "world, metres; xyzw quaternion", **where}}
+        feats[IS_KEYFRAME_KEY] = {"dtype": "int64", "shape": (1,), "names": None,
+                                  "info": {"frames": frames, "every": every if frames != "all" else None}}
+        feats[NEXT_KEYFRAME_KEY] = {"dtype": "int64", "shape": (1,), "names": None}
     if source in SIMULATED_SOURCES:
         feats[SIM_TIME_KEY] = {"dtype": "float32", "shape": (1,), "names": None,
                                "info": {"unit": "s", "meaning": "simulation time of the frame (frame index / fps); "
                                         "timestamps count stored rows, which --frames keyframes thins"}}
-        feats[CONTROLLER_KEY] = {"dtype": "float32", "shape": (len(CONTROLLER_NAMES),), "names": list(CONTROLLER_NAMES)}
+        if frames != UNLABELED_FRAMES:
+            feats[CONTROLLER_KEY] = {"dtype": "float32", "shape": (len(CONTROLLER_NAMES),),
+                                     "names": list(CONTROLLER_NAMES)}
     for key in LABEL_KEYS[source]:
         feats[key] = {"dtype": "int64", "shape": (1,), "names": None}
     return feats

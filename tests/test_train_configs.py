@@ -8,6 +8,7 @@ and then builds the DataLoader iterator, which draws a seed from torch's global 
 stream is shifted by one draw (measured: resumed weights differ from the straight run's when augmenting).
 """
 
+import dataclasses
 import json
 import os
 import shutil
@@ -39,7 +40,7 @@ def parse(path: Path, args=()) -> TrainPipelineConfig:
 
 def test_table1_configs_parse_and_state_only_their_row():
     assert sorted(p.stem for p in (REPO / "configs").glob("*.json")) == sorted([*CONFIGS, "rlbench_open_drawer",
-                                                                               "libero_goal"])
+                                                                               "libero_goal", "pretrain_drawer"])
     cfgs = {name: parse(REPO / "configs" / f"{name}.json") for name in CONFIGS}
     for name, cfg in cfgs.items():
         assert isinstance(cfg.policy, PerAct3DConfig)
@@ -58,6 +59,17 @@ def test_table1_configs_parse_and_state_only_their_row():
     runs = {name: {k: getattr(cfg, k) for k in ("seed", "batch_size", "steps", "num_workers", "log_freq", "save_freq")}
             for name, cfg in cfgs.items()}
     assert len({json.dumps(r, sort_keys=True) for r in runs.values()}) == 1 and runs["peract_baseline"]["batch_size"] == 8
+
+
+def test_pretraining_config_is_the_masked_recipe_with_the_pretrain_objective():
+    """configs/pretrain_drawer.json differs from the masked row's file in its objective, data and output only."""
+    pre, masked = parse(REPO / "configs" / "pretrain_drawer.json"), parse(REPO / "configs" / "masked_reconstruction.json")
+    pre.validate()
+    assert pre.policy.objective == "pretrain" and masked.policy.objective == "policy"
+    assert dataclasses.replace(pre.policy, objective="policy") == masked.policy
+    for k in ("seed", "batch_size", "steps", "num_workers", "save_freq"):
+        assert getattr(pre, k) == getattr(masked, k), k
+    assert pre.dataset.depth_output_unit == "m" and pre.dataset.root != masked.dataset.root
 
 
 def test_defaults_are_the_masked_row_of_table1():

@@ -94,8 +94,9 @@ def record_demo(world: World, episode, expert: Expert) -> Demo:
     return demo
 
 
-def render_demo_frames(world: World, demo: Demo, frames: Iterable[int]) -> dict[int, dict[str, CameraFrame]]:
-    """Frame t -> its cameras, rendered from the simulator's state at t. Leaves the world at the last of them:
+def render_demo_frames(world: World, demo, frames: Iterable[int]) -> dict[int, dict[str, CameraFrame]]:
+    """Frame t -> its cameras, rendered from the simulator's state at t (`demo`: a Demo, or any recording
+    with its `sim_states`, e.g. sim.explore.Exploration). Leaves the world at the last of them:
     reset it before stepping again."""
     out = {}
     for t in frames:
