@@ -211,8 +211,9 @@ def summarize(cells: list[dict], args: argparse.Namespace) -> dict:
 
 
 def paired(cells: list[dict]) -> dict:
-    """masked - PerAct at the step both evaluated, over the seeds both have, episodes paired by task and initial
-    state (or placement seed): per task and over all tasks (points, 95% bootstrap interval)."""
+    """masked - PerAct at the step both evaluated, over the seeds both have, episodes paired by seed, task and
+    initial state (or placement seed): per task and over all tasks, and each seed alone over all tasks (points, 95%
+    bootstrap interval)."""
     by = {(c["row"], c["seed"]): c for c in cells}
     seeds = sorted(s for (r, s) in by if r == "masked" and ("PerAct", s) in by)
     steps = sorted({st for s in seeds for st in by[("masked", s)]["steps"]} & {st for s in seeds for st in by[("PerAct", s)]["steps"]})
@@ -220,16 +221,19 @@ def paired(cells: list[dict]) -> dict:
         return {}
     step = steps[-1]
 
-    def matrix(row: str, tasks: list[str]) -> np.ndarray:  # (seeds, episodes) 0/1, episodes in a fixed order
+    def matrix(row: str, tasks: list[str], of_seeds=seeds) -> np.ndarray:  # (seeds, episodes) 0/1, a fixed order
         def key(e):
             return (e["task_name"], e["init_state"] if e.get("init_state") is not None else e["seed"])
         return np.array([[float(e["success"]) for t in tasks
-                          for e in sorted(by[(row, s)]["steps"][step]["per_task"][t], key=key)] for s in seeds])
+                          for e in sorted(by[(row, s)]["steps"][step]["per_task"][t], key=key)] for s in of_seeds])
 
     tasks = sorted(by[("masked", seeds[0])]["steps"][step]["per_task"])
     rng = np.random.default_rng(0)
     out = {"step": str(step), "seeds": seeds, "all": paired_difference(matrix("masked", tasks), matrix("PerAct", tasks), rng)}
     out["tasks"] = {t: paired_difference(matrix("masked", [t]), matrix("PerAct", [t]), rng) for t in tasks}
+    if len(seeds) > 1:
+        out["per_seed"] = {str(s): paired_difference(matrix("masked", tasks, [s]), matrix("PerAct", tasks, [s]), rng)
+                           for s in seeds}
     return out
 
 
@@ -259,6 +263,9 @@ def markdown(summary: dict, args: argparse.Namespace) -> str:
         for task, d in list(p["tasks"].items()) + [("**all tasks**", p["all"])]:
             lo, hi = d["ci95"]
             lines.append(f"| {task} | {d['mean_points']:+.1f} [{lo:+.1f}, {hi:+.1f}] |")
+        for seed, d in p.get("per_seed", {}).items():
+            lo, hi = d["ci95"]
+            lines.append(f"| all tasks, seed {seed} alone | {d['mean_points']:+.1f} [{lo:+.1f}, {hi:+.1f}] |")
         lines.append("")
     lines += ["## Published LIBERO-Goal figures (50 human demos a task, per-step actions, robosuite 1.4)", "",
               "| policy | success % | source |", "|---|---|---|"]

@@ -63,10 +63,12 @@ def log_episode_to_rerun(ds, bounds, path: Path, episode: int, stride: int = 1) 
                                                      camera_xyz=rr.ViewCoordinates.RDF))  # OpenCV axes
             rec.log(f"world/{cam}/image/rgb", rr.Image(rgb))
             rec.log(f"world/{cam}/image/depth", rr.DepthImage(depth, meter=1.0))
-        action, state = item[schema.ACTION_KEY].numpy(), item[schema.STATE_KEY].numpy()
-        axes = Rotation.from_quat(action[3:7]).as_matrix().T * 0.08  # (3, 3) rows: the grip frame's x, y, z
-        rec.log("world/next_keyframe", rr.Arrows3D(origins=np.repeat(action[None, :3], 3, 0), vectors=axes,
-                                                    colors=[(255, 0, 0), (0, 255, 0), (0, 0, 255)]))
+        state = item[schema.STATE_KEY].numpy()
+        if schema.ACTION_KEY in item:  # an unlabeled dataset has none
+            action = item[schema.ACTION_KEY].numpy()
+            axes = Rotation.from_quat(action[3:7]).as_matrix().T * 0.08  # (3, 3) rows: the grip frame's x, y, z
+            rec.log("world/next_keyframe", rr.Arrows3D(origins=np.repeat(action[None, :3], 3, 0), vectors=axes,
+                                                        colors=[(255, 0, 0), (0, 255, 0), (0, 0, 255)]))
         rec.log("world/gripper_now", rr.Points3D(state[None, :3], colors=[(255, 165, 0)], radii=0.01))
     rec.flush()
     return len(frames)
@@ -115,22 +117,25 @@ def main(argv=None) -> int:
     pts, cols = fused_cloud(item, bounds)
     from lerobot_peract3d import schema
 
-    action = item[schema.ACTION_KEY].numpy()
+    action = item[schema.ACTION_KEY].numpy() if schema.ACTION_KEY in item else None  # None: unlabeled
     state = item[schema.STATE_KEY].numpy()
 
     fig = plt.figure(figsize=(9, 8))
     ax = fig.add_subplot(projection="3d")
     ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], c=cols, s=1.5, depthshade=False, alpha=0.5)
-    rot = Rotation.from_quat(action[3:7]).as_matrix()
-    for axis, colour in zip(range(3), ("r", "g", "b")):  # the next keyframe's grip-site frame
-        ax.quiver(*action[:3], *(0.08 * rot[:, axis]), color=colour, linewidth=2.5)
-    ax.scatter(*action[:3], color="magenta", s=300, marker="*", depthshade=False, zorder=10, label="next keyframe gripper")
+    if action is not None:
+        rot = Rotation.from_quat(action[3:7]).as_matrix()
+        for axis, colour in zip(range(3), ("r", "g", "b")):  # the next keyframe's grip-site frame
+            ax.quiver(*action[:3], *(0.08 * rot[:, axis]), color=colour, linewidth=2.5)
+        ax.scatter(*action[:3], color="magenta", s=300, marker="*", depthshade=False, zorder=10,
+                   label="next keyframe gripper")
     ax.scatter(*state[:3], color="orange", s=120, marker="o", depthshade=False, zorder=10, label="gripper now")
     ax.set_xlim(bounds[0], bounds[3]); ax.set_ylim(bounds[1], bounds[4]); ax.set_zlim(bounds[2], bounds[5])
     ax.set_xlabel("x (m)"); ax.set_ylabel("y (m)"); ax.set_zlabel("z (m)")
     ax.view_init(elev=35, azim=-150)
     ax.set_title(f"{item['task']}: episode {args.episode}, frame {args.frame}, {len(pts)} points in bounds\n"
-                 f"next keyframe: gripper {'open' if action[7] > 0.5 else 'closed'}")
+                 + ("unlabeled: no action" if action is None else
+                    f"next keyframe: gripper {'open' if action[7] > 0.5 else 'closed'}"))
     ax.legend(loc="upper left")
     fig.tight_layout()
     fig.savefig(args.out, dpi=110)

@@ -128,9 +128,9 @@ def test_eta_counts_the_cells_left_jobs_at_a_time():
 def test_libero_paired_difference_pairs_episodes_by_initial_state():
     from benchmarks import libero
 
-    def cell(row, wins, order):
+    def cell(row, wins, order, seed=1000):
         eps = [{"task_name": "t", "init_state": i, "seed": None, "success": i in wins} for i in order]
-        return {"row": row, "seed": 1000, "train_seconds": 0.0,
+        return {"row": row, "seed": seed, "train_seconds": 0.0,
                 "steps": {6000: {"eval_seconds": 0.0, "per_task": {"t": eps}}}}
 
     # the same four initial states, logged in different orders, and both rows win on states 0 and 1: paired by
@@ -141,3 +141,9 @@ def test_libero_paired_difference_pairs_episodes_by_initial_state():
     assert p["all"]["mean_points"] == 0.0 and p["all"]["ci95"] == [0.0, 0.0]
     assert p["tasks"]["t"]["ci95"] == [0.0, 0.0]
     assert libero.paired(cells[:1]) == {}  # nothing to pair
+    assert "per_seed" not in p
+    # a second seed where masked wins everything: pooled +50, each seed alone as it is
+    two = cells + [cell("masked", {0, 1, 2, 3}, [0, 1, 2, 3], 1001), cell("PerAct", set(), [3, 2, 1, 0], 1001)]
+    p = libero.paired(two)
+    assert p["seeds"] == [1000, 1001] and p["all"]["mean_points"] == 50.0
+    assert p["per_seed"]["1000"]["mean_points"] == 0.0 and p["per_seed"]["1001"]["ci95"] == [100.0, 100.0]

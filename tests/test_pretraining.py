@@ -134,6 +134,10 @@ def test_recorder_writes_unlabeled_placements(unlabeled_dataset, tmp_path, capsy
         assert torch.isfinite(depth).all() and (depth > 0).float().mean() > 0.5
     seeds = {int(r[schema.EPISODE_SEED_KEY]) for r in rows}
     assert seeds == {20000, 20001}
+    from conversion import inspect
+
+    assert inspect.main([str(root), "--episode", "1", "--frame", "2", "--out", str(tmp_path / "view.png")]) == 0
+    assert (tmp_path / "view.png").stat().st_size > 0
 
     # the recorder refuses what an unlabeled recording cannot be, and a resume with other poses
     assert record.main(["--unlabeled", "--frames", "keyframes", "--repo-id", "local/x", "--root",
