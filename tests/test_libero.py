@@ -224,3 +224,23 @@ def test_a_policy_of_the_drawer_world_refuses_the_libero_env(libero_world):
     policy = PerAct3DPolicy(PerAct3DConfig(**TINY_POLICY, instructions=["open the top drawer"])).eval()
     with pytest.raises(ValueError, match=r"the env's world spans scene bounds.*another world.*open the top drawer"):
         policy.select_action(batch)
+
+
+def test_unlabeled_exploration_of_a_libero_scene(libero_world):
+    """The exploration behind `conversion.record --unlabeled` drives LIBERO through the same World interface: the
+    arm reaches sampled poses inside LIBERO's workspace, and every frame renders."""
+    from lerobot_peract3d.sim.demo import render_demo_frames
+    from lerobot_peract3d.sim.explore import explore
+    from lerobot_peract3d.sim.libero.world import LiberoEpisode
+
+    run = explore(libero_world, LiberoEpisode(task=0, seed=20000), seed=20000, poses=2)
+    again = explore(libero_world, LiberoEpisode(task=0, seed=20000), seed=20000, poses=2)
+    assert run.num_frames == 3 and run.instruction == libero_world.instruction
+    np.testing.assert_allclose(run.states, again.states, atol=1e-6)  # the poses are the seed's
+    pos = run.states[:, :3]
+    assert (np.linalg.norm(np.diff(pos, axis=0), axis=1) > 0.01).all()
+    lo, hi = np.asarray(libero_world.scene_bounds[:3]), np.asarray(libero_world.scene_bounds[3:])
+    assert ((pos > lo) & (pos < hi)).all()
+    frames = render_demo_frames(libero_world, run, range(run.num_frames))
+    assert set(frames[2]) == set(libero_world.cameras)
+    assert all(np.isfinite(f.depth).all() for f in frames[2].values())

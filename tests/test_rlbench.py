@@ -289,6 +289,10 @@ def test_imported_dataset_trains_and_acts_with_its_own_cameras_bounds_and_unit(e
     assert torch.isfinite(loss) and info["occupied_patches_per_sample"] > 0
     policy.eval()
     assert policy.select_action(batch).shape == (4, schema.ACTION_DIM)
+    # any RGB-D dataset with calibration pretrains the reconstruction: the import's actions are not read
+    pretrain = make_policy(PerAct3DConfig(**TINY_POLICY, objective="pretrain"), ds_meta=ds.meta)
+    loss, info = pretrain.forward({k: v for k, v in batch.items() if k != schema.ACTION_KEY})
+    assert torch.isfinite(loss) and info["occupancy"] > 0 and "translation" not in info
 
 
 # ---------------------------------------------------------------- PerAct's own demos (../shared)
