@@ -172,15 +172,15 @@ def markdown(report: dict) -> str:
     lines = [f"Pretrained on {pre['data']} ({pre['steps']} steps, seed {pre['seed']}), fine-tuned on the ablation's "
              f"3-demo set; closed loop on the validation seeds {VALIDATION_SEED}-{VALIDATION_SEED + episodes - 1}, "
              f"{episodes} episodes per condition. Baselines: the ablation's committed 3-demo cells.", "",
-             "| row | seed | " + " | ".join(CONDITIONS) + " | total | hidden IoU | hidden RGB err |",
-             "|" + "---|" * (len(CONDITIONS) + 5)]
+             "| row | seed | " + " | ".join(CONDITIONS) + " | total | hidden IoU | visible IoU | hidden RGB err |",
+             "|" + "---|" * (len(CONDITIONS) + 6)]
     for c in sorted(report["cells"], key=lambda c: ((ROW, *BASELINES).index(c["row"]), c["seed"])):
         q = c.get("reconstruction_quality") or {}
-        iou = f"{q['hidden']['occupancy_iou']:.2f}" if "hidden" in q else "-"
+        iou = [f"{q[k]['occupancy_iou']:.2f}" if k in q else "-" for k in ("hidden", "visible")]
         rgb = f"{q['hidden']['rgb_error']:.3f}" if "hidden" in q else "-"
         total = sum(sum(v) for v in c["successes"].values())
         lines.append(f"| {c['row']} | {c['seed']} | " + " | ".join(str(sum(c["successes"][k])) for k in CONDITIONS)
-                     + f" | {total}/{episodes * len(CONDITIONS)} | {iou} | {rgb} |")
+                     + f" | {total}/{episodes * len(CONDITIONS)} | {iou[0]} | {iou[1]} | {rgb} |")
     q = pre.get("reconstruction_quality") or {}
     if "hidden" in q:
         lines += ["", f"The pretrained checkpoint itself on the validation demos: hidden-patch occupancy IoU "
