@@ -161,15 +161,7 @@ class PerAct3DPolicy(PreTrainedPolicy):
         cfg = self.config
         if cfg.objective == "pretrain":
             return self._pretraining_loss(batch)
-        points, colors, valid, proprio, tasks = self._observation(batch)
-        action = self._training_action(batch, points.device)
-        if self.training and cfg.augment:
-            points, colors, proprio, action = self._augment(points, colors, proprio, action)
-        vox = self.voxelizer(points, colors, valid)
-        hidden = None
-        if self.training and cfg.reconstruction == "masked":
-            hidden = random_patch_mask(vox.batch_size, vox.num_patches, cfg.mask_ratio, cfg.mask_sample_fraction,
-                                       device=points.device)
+        vox, hidden, proprio, tasks, action = self._training_scene(batch, with_action=True)
         target = self.codec.encode(action)
         p3 = cfg.patch_size**3
         target_id = raster_to_patch_major(target.voxel, vox.grid, vox.patch)  # (B,) patch-major voxel ids
@@ -191,16 +183,9 @@ class PerAct3DPolicy(PreTrainedPolicy):
         is read, so the batch may come from an unlabeled dataset. Augmentation turns the scene about the
         workspace's centre (there is no keyframe to turn it about)."""
         cfg = self.config
-        points, colors, valid, proprio, tasks = self._observation(batch)
-        if self.training and cfg.augment:
-            points, colors, proprio, _ = self._augment(points, colors, proprio, None)
-        vox = self.voxelizer(points, colors, valid)
-        hidden = None
-        if self.training and cfg.reconstruction == "masked":
-            hidden = random_patch_mask(vox.batch_size, vox.num_patches, cfg.mask_ratio, cfg.mask_sample_fraction,
-                                       device=points.device)
+        vox, hidden, proprio, tasks, _ = self._training_scene(batch, with_action=False)
         out = self.model.reconstruction(self._network_input(vox, hidden, proprio, tasks),
-                                        torch.arange(vox.patch_id.numel(), device=points.device))
+                                        torch.arange(vox.patch_id.numel(), device=proprio.device))
         terms = self._reconstruction_terms(out, vox)
         loss = cfg.occupancy_loss_weight * terms["occupancy"] + cfg.rgb_loss_weight * terms["rgb"]
         with torch.no_grad():
@@ -218,6 +203,21 @@ class PerAct3DPolicy(PreTrainedPolicy):
                 "checkpoint> --policy.objective=policy --dataset.repo_id=... --dataset.root=...")
 
     # ---------------------------------------------------------------- internals
+    def _training_scene(self, batch: dict, with_action: bool):
+        """A training batch's scene, augmented (in training) and voxelized, the patches a masked sample hides, and
+        the next-keyframe action (None without `with_action`)."""
+        cfg = self.config
+        points, colors, valid, proprio, tasks = self._observation(batch)
+        action = self._training_action(batch, points.device) if with_action else None
+        if self.training and cfg.augment:
+            points, colors, proprio, action = self._augment(points, colors, proprio, action)
+        vox = self.voxelizer(points, colors, valid)
+        hidden = None
+        if self.training and cfg.reconstruction == "masked":
+            hidden = random_patch_mask(vox.batch_size, vox.num_patches, cfg.mask_ratio, cfg.mask_sample_fraction,
+                                       device=points.device)
+        return vox, hidden, proprio, tasks, action
+
     def _training_action(self, batch: dict, device) -> Tensor:
         """The batch's next-keyframe action as (B, 9), checked."""
         if schema.ACTION_KEY not in batch:
@@ -238,7 +238,7 @@ class PerAct3DPolicy(PreTrainedPolicy):
         if action is None:
             centre = torch.tensor(cfg.scene_bounds, dtype=points.dtype, device=points.device).view(2, 3).mean(0)
             pivot = torch.cat([centre, centre.new_tensor([0.0, 0.0, 0.0, 1.0, 1.0, 0.0])]).expand(points.shape[0], -1)
-            points, _ = se3_augment(points, pivot, cfg.scene_bounds, self.aug_params)
+            points, _ = se3_augment(points, pivot, cfg.scene_bounds, self.aug_params)  # action stays None
         else:
             points, action = se3_augment(points, action, cfg.scene_bounds, self.aug_params)
         if cfg.aug_color_prob > 0:
