@@ -143,20 +143,24 @@ def demo_rows(demo, kept: KeptFrames, frames: dict, labels: dict[str, int]) -> l
         row = {schema.STATE_KEY: demo.states[t], schema.ACTION_KEY: actions[t],
                schema.CONTROLLER_KEY: demo.commands[t].astype(np.float32),
                schema.SIM_TIME_KEY: np.array([t / schema.FPS], np.float32)}
-        for cam, f in frames[t].items():
-            row.update(camera_columns(cam, f.rgb, f.depth, f.intrinsics, f.extrinsics))
-        return row
+        return {**row, **rendered_columns(frames[t])}
 
     return episode_rows(kept, demo.instruction, columns, labels)
+
+
+def rendered_columns(cameras: dict) -> dict:
+    """One frame's camera columns from its rendering (camera -> CameraFrame)."""
+    row = {}
+    for cam, f in cameras.items():
+        row.update(camera_columns(cam, f.rgb, f.depth, f.intrinsics, f.extrinsics))
+    return row
 
 
 def exploration_rows(exploration, frames: dict, labels: dict[str, int]) -> list[dict]:
     """The dataset rows of one placement's unlabeled frames (sim.explore.Exploration): no action, no keyframes."""
     def columns(i: int) -> dict:
-        row = {schema.STATE_KEY: exploration.states[i], schema.SIM_TIME_KEY: exploration.sim_time_s[i:i + 1]}
-        for cam, f in frames[i].items():
-            row.update(camera_columns(cam, f.rgb, f.depth, f.intrinsics, f.extrinsics))
-        return row
+        return {schema.STATE_KEY: exploration.states[i], schema.SIM_TIME_KEY: exploration.sim_time_s[i:i + 1],
+                **rendered_columns(frames[i])}
 
     return unlabeled_rows(list(range(exploration.num_frames)), exploration.instruction, columns, labels)
 

@@ -100,7 +100,7 @@ def adopt_dataset(config, dataset_meta) -> None:
 
 def dataset_scene_bounds(features: dict) -> list[float]:
     """The workspace a dataset records in its action feature's info."""
-    where = schema.ACTION_KEY if schema.is_labeled(features) else schema.STATE_KEY
+    where = schema.bounds_feature(features)
     bounds = schema.bounds_info(features).get(schema.SCENE_BOUNDS_INFO)
     if bounds is None and _recorder_schema_version(features) in (1, 2):
         return list(schema.WORKSPACE_BOUNDS)  # the recorder's fixed workspace, before datasets recorded it

@@ -125,7 +125,7 @@ class PerAct3DPolicy(PreTrainedPolicy):
         With inference_shifts S > 1 the S copies of the scene run as one batch: a sub-patch shift changes which
         patch and offset a point falls in, so the copies err differently, and their median translation drops
         a copy's outlier (measured on the validation demos: docs/results/inference_shifts.md)."""
-        self._check_acts()
+        self._refuse_if_pretrained()
         points, colors, valid, proprio, tasks = self._observation(batch)
         s = self.config.inference_shifts
         shifts = view_shifts(s, self.voxelizer.voxel_edge_m(), self.config.patch_size).to(points)  # (S, 3) metres
@@ -195,7 +195,7 @@ class PerAct3DPolicy(PreTrainedPolicy):
                 info["masked_samples"] = float(hidden.any(-1).float().mean())
         return loss, info
 
-    def _check_acts(self) -> None:
+    def _refuse_if_pretrained(self) -> None:
         if self.config.objective == "pretrain":
             raise RuntimeError(
                 "this policy was pretrained (objective='pretrain'): it learned the reconstruction only, and its action "

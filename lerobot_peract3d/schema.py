@@ -146,11 +146,15 @@ def is_labeled(features: dict) -> bool:
     return ACTION_KEY in features
 
 
+def bounds_feature(features: dict) -> str:
+    """The feature whose info records a dataset's scene bounds and source: the action, or an unlabeled dataset's
+    state."""
+    return ACTION_KEY if is_labeled(features) else STATE_KEY
+
+
 def bounds_info(features: dict) -> dict:
-    """The info that records a dataset's scene bounds and source: its action feature's, or an unlabeled
-    dataset's state feature's."""
-    key = ACTION_KEY if is_labeled(features) else STATE_KEY
-    return (features.get(key) or {}).get("info") or {}
+    """That feature's info."""
+    return (features.get(bounds_feature(features)) or {}).get("info") or {}
 
 # observation.state layout (11 floats)
 STATE_NAMES: tuple[str, ...] = (
