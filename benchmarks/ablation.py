@@ -142,7 +142,8 @@ def run_cell(cell: Cell, args: argparse.Namespace, slots: threading.Semaphore) -
         if train_dir.exists():  # a cell cut off mid-training (it saves its last step only): train it again
             print(f"{train_dir}: unfinished training, started again", flush=True)
             shutil.rmtree(train_dir)
-        run(train_command(config, setting.data(), train_dir, steps, seed=cell.seed, policy_args=extra),
+        run(train_command(config, setting.data(), train_dir, steps, save_freq=args.save_freq, seed=cell.seed,
+                          policy_args=extra),
             train_dir.with_suffix(".log"), threads=1, slots=slots)
         train_seconds = time.perf_counter() - start
     check_trained_with(last, recipe)
@@ -328,6 +329,8 @@ def main(argv=None) -> int:
     ap.add_argument("--budget", type=float, default=1.0, help="scales every setting's training steps")
     ap.add_argument("--quality-demos", type=int, default=10, help="validation demos the reconstruction is scored on")
     ap.add_argument("--jobs", type=int, default=2, help="steps at once, one thread each")
+    ap.add_argument("--save-freq", type=int, default=None,
+                    help="a checkpoint every this many training steps (default: the last only)")
     ap.add_argument("--out", type=Path, default=Path("outputs/ablation"))
     ap.add_argument("--report", type=Path, default=Path("outputs/ablation/ablation"),
                     help="path stem of the report (.json, .md, .png)")
@@ -338,8 +341,9 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.episodes > VALIDATION_DEMOS * 2:
         ap.error(f"--episodes {args.episodes}: the validation seeds hold {2 * VALIDATION_DEMOS} episodes")
-    if BASELINE not in args.rows:
-        ap.error(f"--rows must include {BASELINE}: the differences are paired against it")
+    if BASELINE not in args.rows and len(args.rows) > 1:
+        ap.error(f"--rows must include {BASELINE}: the differences are paired against it (one row alone: its cells "
+                 "and no difference)")
     if args.report_only:
         write_report(finished_cells(args, reported_cells(args)), args)
         return 0
