@@ -147,3 +147,58 @@ def test_libero_paired_difference_pairs_episodes_by_initial_state():
     p = libero.paired(two)
     assert p["seeds"] == [1000, 1001] and p["all"]["mean_points"] == 50.0
     assert p["per_seed"]["1000"]["mean_points"] == 0.0 and p["per_seed"]["1001"]["ci95"] == [100.0, 100.0]
+
+
+def _successes(per_condition: dict[str, int], episodes: int = 10) -> dict[str, list[bool]]:
+    return {c: [i < per_condition.get(c, 8) for i in range(episodes)] for c in CONDITIONS}
+
+
+def test_seed_robustness_reading_follows_its_rule():
+    from benchmarks import seed_robustness as sr
+
+    committed = {1000: _successes({}), 1001: _successes({}), 1002: _successes({})}
+    base = {1000: _successes({"small_body": 6}), 1001: _successes({}), 1002: _successes({"small_body": 9})}
+    # one episode lifted on the worst seed, nothing lost: interval holds 0, worst seed up, pooled not lower
+    lifted = {**base, 1000: _successes({"small_body": 7})}
+    per_seed = {s: {"baseline": base[s], "tail_average": lifted[s]} for s in base}
+    summary = sr.summarize(per_seed, committed, 10)
+    assert summary["reading"] == "no difference we can detect" and summary["adopted"]
+    assert summary["totals"] == {"baseline": [46, 48, 49], "tail_average": [47, 48, 49]}
+    t = summary["baseline_targets"]
+    assert not t["every_condition_at_least_8"] and t["below_8"] == {"small_body": [6, 8, 9]}
+    assert t["conditions_lower_than_committed"] == ["small_body"]  # mean 7.67 < 8
+    assert summary["tail_average_targets"]["conditions_lower_than_committed"] == []  # mean 8.0
+    # the worst seed up but the pooled total down: not adopted
+    traded = {1000: _successes({"small_body": 7}), 1001: _successes({"open_drawer": 6}), 1002: base[1002]}
+    summary = sr.summarize({s: {"baseline": base[s], "tail_average": traded[s]} for s in base}, committed, 10)
+    assert summary["reading"] == "no difference we can detect" and not summary["adopted"]
+    # everything lost on every seed: hurts
+    worse = {s: _successes({c: 2 for c in CONDITIONS}) for s in base}
+    summary = sr.summarize({s: {"baseline": base[s], "tail_average": worse[s]} for s in base}, committed, 10)
+    assert summary["reading"] == "hurts" and not summary["adopted"]
+    # a seed without its average: partial, nothing read; the markdown says so
+    partial = {**per_seed, 1002: {"baseline": base[1002]}}
+    summary = sr.summarize(partial, committed, 10)
+    assert summary["reading"] == "partial" and "adopted" not in summary
+    assert "partial (2 of 3 seeds paired)" in sr.markdown(partial, committed, summary, 10)
+
+
+def test_seed_robustness_failure_analysis_names_the_first_failing_keyframe():
+    from benchmarks import seed_robustness as sr
+
+    def episode(success: bool, drawer: str, failure=None, grasp_cm=1.0) -> dict:
+        steps = [{"position_cm": 0.5, "rotation_deg": 2.0, "gripper_ok": True},
+                 {"position_cm": grasp_cm, "rotation_deg": 4.0, "gripper_ok": True}]
+        return {"success": success, "drawer": drawer, "failure": failure, "steps": steps}
+
+    errors = {"small_body": [episode(True, "top"), episode(False, "top", "step 1 (grasp): position", 3.5),
+                             episode(False, "bottom", "step 1 (grasp): position", 4.5)]}
+    baseline = {c: [True, False, True] for c in CONDITIONS}  # lerobot-eval saw episode 2 succeed
+    fa = sr.failure_analysis({1000: {"baseline": baseline, "keyframe_errors": errors}})
+    a = fa["small_body"]
+    assert a["failed"] == 2 and a["episodes"] == 3 and a["failed_per_seed"] == {"1000": 2}
+    assert a["first_failure"] == {"step 1 (grasp): position": 2}
+    assert a["median_position_cm_at_failure"] == pytest.approx(4.0)
+    assert a["failed_per_drawer"] == {"bottom": "1/1", "top": "1/2"}
+    assert a["matches_lerobot_eval"] == "2/3"
+    assert set(fa) == {"small_body"}  # conditions without errors are left out

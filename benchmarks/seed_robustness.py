@@ -1,0 +1,246 @@
+"""Seed robustness of the recipe (docs/results/decision_rules/decision_rule_seed_robustness.txt): where each training
+seed's episodes fail, and the tail average of its checkpoints against its last checkpoint, closed loop on the
+validation seeds.
+
+    python -m benchmarks.ablation --settings recipe --rows "w/ Masked Reconstruction" --seeds 1000 1001 1002 \\
+        --save-freq 250 --out outputs/seed_robustness --reuse none       # the baseline cells, 250-step checkpoints
+    python -m benchmarks.seed_robustness --out outputs/seed_robustness    # analysis, candidate, report
+
+Per training seed whose training has finished, each step reused when done, one thread each, `--jobs` at once:
+1. `benchmarks.keyframe_errors` of the last checkpoint on the analysis conditions, the validation seeds the cells
+   are evaluated on (from 1000, seed offset 0): the first keyframe off tolerance in each failed episode.
+2. `lerobot_peract3d.checkpoint_average` of the rule's steps, then `lerobot-eval` of it on every condition.
+The report (`--report` .json / .md) is written from what has finished: the committed ablation cells, this run's
+baseline cells and the averages per seed and condition, the paired difference average - baseline with the
+ablation's bootstrap interval, the rule's reading and the issue's targets, and the failure analysis.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import threading
+from collections import Counter
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.ablation import Cell
+from benchmarks.common import VALIDATION_SEED, evaluate, paired_difference, run
+from lerobot_peract3d.checkpoint_average import average
+from lerobot_peract3d.schema import CONDITIONS
+
+ROW = "w/ Masked Reconstruction"
+SETTING = "recipe"
+# the rule's candidate and analysis, written before their results
+AVERAGE_STEPS = (1500, 1750, 2000, 2250, 2500)
+ANALYSIS_CONDITIONS = ("open_drawer", "random_color_frames", "random_color_full_body", "random_texture_frame",
+                       "small_body")
+CONDITION_TARGET = 8  # of 10, every condition on every seed
+AVERAGE_TARGET_PCT = 90.0
+COMMITTED = Path("docs/results/ablation.json")
+
+
+def seed_steps(out: Path, seed: int, episodes: int, slots: threading.Semaphore) -> None:
+    """The analysis and the candidate of one training seed whose training has finished."""
+    folder = Cell(SETTING, ROW, seed).folder(out)
+    run_dir = folder / "train"
+    last = run_dir / "checkpoints" / f"{AVERAGE_STEPS[-1]:06d}" / "pretrained_model"
+    errors = folder / "keyframe_errors.json"
+    if not errors.is_file():
+        run([sys.executable, "-m", "benchmarks.keyframe_errors", "--checkpoint", str(last), "--episodes",
+             str(episodes), "--conditions", *ANALYSIS_CONDITIONS, "--seed", str(VALIDATION_SEED), "--seed-offset", "0",
+             "--out", str(errors)], folder / "keyframe_errors.log", threads=1, slots=slots)
+    model = run_dir / "checkpoints" / f"average_{AVERAGE_STEPS[0]:06d}-{AVERAGE_STEPS[-1]:06d}" / "pretrained_model"
+    if not model.is_dir():
+        average(run_dir, list(AVERAGE_STEPS), model)
+    for c in CONDITIONS:
+        evaluate(model, c, episodes, folder / "tail_average" / f"eval_{c}", seed=VALIDATION_SEED, seed_offset=0,
+                 threads=1, slots=slots)
+
+
+def collected(out: Path, seeds: list[int], episodes: int) -> dict:
+    """Per seed what has finished: the baseline cell, the average's successes, the keyframe errors."""
+    per_seed = {}
+    for seed in seeds:
+        folder = Cell(SETTING, ROW, seed).folder(out)
+        entry = {}
+        if (folder / "cell.json").is_file():
+            entry["baseline"] = json.loads((folder / "cell.json").read_text())["successes"]
+        infos = {c: folder / "tail_average" / f"eval_{c}" / "eval_info.json" for c in CONDITIONS}
+        if all(p.is_file() for p in infos.values()):
+            entry["tail_average"] = {c: [bool(s) for s in json.loads(p.read_text())["per_task"][0]["metrics"]
+                                         ["successes"]][:episodes] for c, p in infos.items()}
+        if (folder / "keyframe_errors.json").is_file():
+            entry["keyframe_errors"] = json.loads((folder / "keyframe_errors.json").read_text())
+        per_seed[seed] = entry
+    return per_seed
+
+
+def committed_cells(seeds: list[int]) -> dict:
+    """The ablation's committed recipe cells of the row (trained on another machine), by seed."""
+    if not COMMITTED.is_file():
+        return {}
+    cells = json.loads(COMMITTED.read_text())["cells"]
+    return {c["seed"]: c["successes"] for c in cells if c["setting"] == SETTING and c["row"] == ROW
+            and c["seed"] in seeds}
+
+
+def targets(by_seed: dict[int, dict], committed: dict[int, dict]) -> dict:
+    """The issue's targets for one set of per-seed successes (all seeds present)."""
+    per_condition = {c: [sum(s[c]) for s in by_seed.values()] for c in CONDITIONS}
+    mean_pct = float(np.mean([100 * np.mean([x for c in CONDITIONS for x in s[c]]) for s in by_seed.values()]))
+    committed_mean = {c: float(np.mean([sum(s[c]) for s in committed.values()])) for c in CONDITIONS} if committed else {}
+    lower = [c for c in committed_mean if np.mean(per_condition[c]) < committed_mean[c]]
+    return {"every_condition_at_least_8": all(min(v) >= CONDITION_TARGET for v in per_condition.values()),
+            "below_8": {c: v for c, v in per_condition.items() if min(v) < CONDITION_TARGET},
+            "mean_pct": mean_pct, "mean_at_least_90": mean_pct >= AVERAGE_TARGET_PCT,
+            "conditions_lower_than_committed": lower}
+
+
+def failure_analysis(per_seed: dict) -> dict:
+    """Per analysis condition, pooled over the seeds: failed episodes, the first failing keyframe and what was off,
+    the errors there, the failures per target drawer, and whether keyframe_errors' successes match lerobot-eval's."""
+    out = {}
+    for c in ANALYSIS_CONDITIONS:
+        episodes = [(seed, e) for seed, s in per_seed.items() if "keyframe_errors" in s
+                    for e in s["keyframe_errors"].get(c, [])]
+        if not episodes:
+            continue
+        failed = [(seed, e) for seed, e in episodes if not e["success"]]
+        at_failure = []
+        for _, e in failed:
+            k = int(e["failure"].split()[1]) if e["failure"].startswith("step ") else None
+            if k is not None and k < len(e["steps"]):
+                at_failure.append((e["steps"][k]["position_cm"], e["steps"][k]["rotation_deg"]))
+        drawers = Counter(e["drawer"] for _, e in episodes)
+        failed_drawers = Counter(e["drawer"] for _, e in failed)
+        agree = [e["success"] == s["baseline"][c][i] for seed, s in per_seed.items()
+                 if "baseline" in s and "keyframe_errors" in s
+                 for i, e in enumerate(s["keyframe_errors"].get(c, []))]
+        out[c] = {"episodes": len(episodes), "failed": len(failed),
+                  "failed_per_seed": {str(seed): sum(1 for s2, _ in failed if s2 == seed) for seed in per_seed},
+                  "first_failure": dict(Counter(e["failure"] for _, e in failed).most_common()),
+                  "median_position_cm_at_failure": float(np.median([p for p, _ in at_failure])) if at_failure else None,
+                  "median_rotation_deg_at_failure": float(np.median([r for _, r in at_failure])) if at_failure else None,
+                  "failed_per_drawer": {d: f"{failed_drawers.get(d, 0)}/{n}" for d, n in sorted(drawers.items())},
+                  "matches_lerobot_eval": f"{sum(agree)}/{len(agree)}" if agree else None}
+    return out
+
+
+def summarize(per_seed: dict, committed: dict, episodes: int) -> dict:
+    seeds = sorted(per_seed)
+    done = [s for s in seeds if {"baseline", "tail_average"} <= per_seed[s].keys()]
+    summary = {"seeds": seeds, "paired_seeds": done, "episodes_per_condition": episodes,
+               "average_steps": list(AVERAGE_STEPS), "failure_analysis": failure_analysis(per_seed)}
+    if committed and len(committed) == len(seeds):
+        summary["committed_targets"] = targets(committed, committed)
+    baseline = {s: per_seed[s]["baseline"] for s in seeds if "baseline" in per_seed[s]}
+    if len(baseline) == len(seeds):
+        summary["baseline_targets"] = targets(baseline, committed)
+    if len(done) < len(seeds):
+        summary["reading"] = "partial"
+        return summary
+    candidate = {s: per_seed[s]["tail_average"] for s in seeds}
+    summary["tail_average_targets"] = targets(candidate, committed)
+    matrix = {name: np.array([[x for c in CONDITIONS for x in d[s][c]] for s in seeds], dtype=float)
+              for name, d in (("baseline", baseline), ("tail_average", candidate))}
+    diff = paired_difference(matrix["tail_average"], matrix["baseline"], np.random.default_rng(0))
+    low, high = diff["ci95"]
+    totals = {name: [int(m[i].sum()) for i in range(len(seeds))] for name, m in matrix.items()}
+    verdict = "helps" if low > 0 else "hurts" if high < 0 else "no difference we can detect"
+    adopted = verdict == "helps" or (verdict != "hurts" and min(totals["tail_average"]) > min(totals["baseline"])
+                                     and sum(totals["tail_average"]) >= sum(totals["baseline"]))
+    summary.update({"paired": diff, "totals": totals, "reading": verdict, "adopted": bool(adopted)})
+    return summary
+
+
+def markdown(per_seed: dict, committed: dict, summary: dict, episodes: int) -> str:
+    lines = [f"Closed loop on the validation seeds {VALIDATION_SEED}-{VALIDATION_SEED + episodes - 1} "
+             f"(`--env.seed_offset=0`), {episodes} episodes per condition; successes per seed. Row: {ROW}, the "
+             f"recipe's 10 demos. Tail average: the mean of the weights at steps {', '.join(map(str, AVERAGE_STEPS))}.",
+             "", "| policy | seed | " + " | ".join(CONDITIONS) + " | total |", "|" + "---|" * (len(CONDITIONS) + 3)]
+    sources = [("committed last checkpoint (another machine)", committed)]
+    sources += [(name, {s: v[key] for s, v in per_seed.items() if key in v})
+                for name, key in (("last checkpoint (this machine)", "baseline"), ("tail average", "tail_average"))]
+    for name, by_seed in sources:
+        for seed in sorted(by_seed):
+            ok = by_seed[seed]
+            lines.append(f"| {name} | {seed} | " + " | ".join(str(sum(ok[c])) for c in CONDITIONS)
+                         + f" | {sum(sum(ok[c]) for c in CONDITIONS)}/{episodes * len(CONDITIONS)} |")
+    lines.append("")
+    if summary["reading"] == "partial":
+        lines.append(f"By the rule: partial ({len(summary['paired_seeds'])} of {len(summary['seeds'])} seeds paired), "
+                     "nothing is read yet.")
+    else:
+        p = summary["paired"]
+        lines += [f"Tail average - last checkpoint: {p['mean_points']:+.1f} points [{p['ci95'][0]:+.1f}, "
+                  f"{p['ci95'][1]:+.1f}] over {len(summary['seeds'])} seeds (per seed "
+                  f"{', '.join(f'{x:+.1f}' for x in p['per_seed_points'])}); totals per seed "
+                  f"{summary['totals']['baseline']} -> {summary['totals']['tail_average']}.",
+                  f"By the rule: {summary['reading']}; {'adopted' if summary['adopted'] else 'not adopted'}."]
+    lines += ["", "The issue's targets (every condition >= 8/10 on every seed; mean >= 90 %; no condition's mean lower "
+              "than the committed cells'):", ""]
+    for key, name in (("committed_targets", "committed cells"), ("baseline_targets", "last checkpoint, this machine"),
+                      ("tail_average_targets", "tail average")):
+        if key in summary:
+            t = summary[key]
+            below = "; ".join(f"{c} {v}" for c, v in t["below_8"].items()) or "none"
+            lower = ", ".join(t["conditions_lower_than_committed"]) or "none"
+            lines.append(f"- {name}: mean {t['mean_pct']:.1f} %; conditions below 8/10 on some seed: {below}; "
+                         f"conditions whose mean is lower than the committed cells': {lower}")
+    fa = summary["failure_analysis"]
+    if fa:
+        lines += ["", "Failure analysis of the last checkpoints (`benchmarks.keyframe_errors`, the same episodes): "
+                  "the first keyframe off tolerance (2 cm, 10 deg, gripper) in each failed episode, pooled over the "
+                  "seeds.", "",
+                  "| condition | failed | per seed | first failure (count) | median position / rotation error there "
+                  "| failed per target drawer | successes match lerobot-eval |", "|---|---|---|---|---|---|---|"]
+        for c, a in fa.items():
+            where = "; ".join(f"{k} ({n})" for k, n in a["first_failure"].items()) or "-"
+            err = (f"{a['median_position_cm_at_failure']:.1f} cm / {a['median_rotation_deg_at_failure']:.1f} deg"
+                   if a["median_position_cm_at_failure"] is not None else "-")
+            drawers = ", ".join(f"{d} {v}" for d, v in a["failed_per_drawer"].items())
+            lines.append(f"| {c} | {a['failed']}/{a['episodes']} | "
+                         + " / ".join(a["failed_per_seed"].values()) + f" | {where} | {err} | {drawers} | "
+                         f"{a['matches_lerobot_eval'] or '-'} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.seed_robustness", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", type=Path, default=Path("outputs/seed_robustness"), help="the ablation run's --out")
+    ap.add_argument("--seeds", nargs="+", type=int, default=[1000, 1001, 1002], help="training seeds")
+    ap.add_argument("--episodes", type=int, default=10, help="validation episodes per condition (seeds from 1000)")
+    ap.add_argument("--jobs", type=int, default=1, help="steps at once, one thread each")
+    ap.add_argument("--report", type=Path, default=Path("outputs/seed_robustness/seed_robustness"),
+                    help="path stem of the report (.json, .md)")
+    ap.add_argument("--report-only", action="store_true", help="rewrite the report from what has finished")
+    args = ap.parse_args(argv)
+    if not args.report_only:
+        ready = [s for s in args.seeds if (Cell(SETTING, ROW, s).folder(args.out) / "train" / "checkpoints"
+                                            / f"{AVERAGE_STEPS[-1]:06d}").is_dir()]
+        print(f"trainings finished for seeds {ready} of {args.seeds}", flush=True)
+        slots = threading.Semaphore(args.jobs)
+        with ThreadPoolExecutor(args.jobs) as pool:
+            for f in [pool.submit(seed_steps, args.out, s, args.episodes, slots) for s in ready]:
+                f.result()
+    per_seed = collected(args.out, args.seeds, args.episodes)
+    committed = committed_cells(args.seeds)
+    summary = summarize(per_seed, committed, args.episodes)
+    args.report.parent.mkdir(parents=True, exist_ok=True)
+    args.report.with_suffix(".json").write_text(json.dumps(
+        {"row": ROW, "setting": SETTING, "validation_seed": VALIDATION_SEED, "committed": committed,
+         "per_seed": {str(s): {k: v for k, v in e.items() if k != "keyframe_errors"} for s, e in per_seed.items()},
+         "summary": summary}, indent=2))
+    text = markdown(per_seed, committed, summary, args.episodes)
+    args.report.with_suffix(".md").write_text(text + "\n")
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
