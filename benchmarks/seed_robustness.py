@@ -36,6 +36,7 @@ ROW = "w/ Masked Reconstruction"
 SETTING = "recipe"
 # the rule's candidate and analysis, written before their results
 AVERAGE_STEPS = (1500, 1750, 2000, 2250, 2500)
+SINGLE_STEPS = AVERAGE_STEPS[:-1]  # the amendment: each tail checkpoint alone (the last is the baseline's)
 ANALYSIS_CONDITIONS = ("open_drawer", "random_color_frames", "random_color_full_body", "random_texture_frame",
                        "small_body")
 CONDITION_TARGET = 8  # of 10, every condition on every seed
@@ -43,8 +44,9 @@ AVERAGE_TARGET_PCT = 90.0
 COMMITTED = Path("docs/results/ablation.json")
 
 
-def seed_steps(out: Path, seed: int, episodes: int, slots: threading.Semaphore) -> None:
-    """The analysis and the candidate of one training seed whose training has finished."""
+def seed_steps(out: Path, seed: int, episodes: int, slots: threading.Semaphore, singles: bool = False) -> None:
+    """The analysis and the candidate of one training seed whose training has finished; with `singles`, the
+    tail checkpoints alone too."""
     folder = Cell(SETTING, ROW, seed).folder(out)
     run_dir = folder / "train"
     last = run_dir / "checkpoints" / f"{AVERAGE_STEPS[-1]:06d}" / "pretrained_model"
@@ -59,6 +61,20 @@ def seed_steps(out: Path, seed: int, episodes: int, slots: threading.Semaphore) 
     for c in CONDITIONS:
         evaluate(model, c, episodes, folder / "tail_average" / f"eval_{c}", seed=VALIDATION_SEED, seed_offset=0,
                  threads=1, slots=slots)
+    for step in SINGLE_STEPS if singles else ():
+        for c in CONDITIONS:
+            evaluate(run_dir / "checkpoints" / f"{step:06d}" / "pretrained_model", c, episodes,
+                     folder / f"checkpoint_{step:06d}" / f"eval_{c}", seed=VALIDATION_SEED, seed_offset=0, threads=1,
+                     slots=slots)
+
+
+def evaluated(folder: Path, episodes: int) -> dict | None:
+    """Per condition successes of the lerobot-eval runs under `folder` (eval_<condition>), None until all ran."""
+    infos = {c: folder / f"eval_{c}" / "eval_info.json" for c in CONDITIONS}
+    if not all(p.is_file() for p in infos.values()):
+        return None
+    return {c: [bool(s) for s in json.loads(p.read_text())["per_task"][0]["metrics"]["successes"]][:episodes]
+            for c, p in infos.items()}
 
 
 def collected(out: Path, seeds: list[int], episodes: int) -> dict:
@@ -69,10 +85,12 @@ def collected(out: Path, seeds: list[int], episodes: int) -> dict:
         entry = {}
         if (folder / "cell.json").is_file():
             entry["baseline"] = json.loads((folder / "cell.json").read_text())["successes"]
-        infos = {c: folder / "tail_average" / f"eval_{c}" / "eval_info.json" for c in CONDITIONS}
-        if all(p.is_file() for p in infos.values()):
-            entry["tail_average"] = {c: [bool(s) for s in json.loads(p.read_text())["per_task"][0]["metrics"]
-                                         ["successes"]][:episodes] for c, p in infos.items()}
+        if (ok := evaluated(folder / "tail_average", episodes)) is not None:
+            entry["tail_average"] = ok
+        singles = {step: ok for step in SINGLE_STEPS
+                   if (ok := evaluated(folder / f"checkpoint_{step:06d}", episodes)) is not None}
+        if singles:
+            entry["checkpoints"] = singles
         if (folder / "keyframe_errors.json").is_file():
             entry["keyframe_errors"] = json.loads((folder / "keyframe_errors.json").read_text())
         per_seed[seed] = entry
@@ -130,11 +148,29 @@ def failure_analysis(per_seed: dict) -> dict:
     return out
 
 
+def checkpoint_spread(per_seed: dict) -> dict:
+    """Totals of each tail checkpoint per seed (the last is the baseline's), the range within each seed, and the
+    range between seeds at each step; only seeds with every checkpoint evaluated."""
+    def total(ok: dict) -> int:
+        return sum(sum(v) for v in ok.values())
+
+    full = {s: {**{step: total(ok) for step, ok in e.get("checkpoints", {}).items()},
+                AVERAGE_STEPS[-1]: total(e["baseline"])}
+            for s, e in per_seed.items() if "baseline" in e and len(e.get("checkpoints", {})) == len(SINGLE_STEPS)}
+    if not full:
+        return {}
+    return {"totals": {str(s): {str(k): v for k, v in t.items()} for s, t in full.items()},
+            "within_seed_range": {str(s): max(t.values()) - min(t.values()) for s, t in full.items()},
+            "between_seeds_range": {str(step): max(t[step] for t in full.values()) - min(t[step] for t in full.values())
+                                    for step in AVERAGE_STEPS}}
+
+
 def summarize(per_seed: dict, committed: dict, episodes: int) -> dict:
     seeds = sorted(per_seed)
     done = [s for s in seeds if {"baseline", "tail_average"} <= per_seed[s].keys()]
     summary = {"seeds": seeds, "paired_seeds": done, "episodes_per_condition": episodes,
-               "average_steps": list(AVERAGE_STEPS), "failure_analysis": failure_analysis(per_seed)}
+               "average_steps": list(AVERAGE_STEPS), "failure_analysis": failure_analysis(per_seed),
+               "checkpoint_spread": checkpoint_spread(per_seed)}
     if committed and len(committed) == len(seeds):
         summary["committed_targets"] = targets(committed, committed)
     baseline = {s: per_seed[s]["baseline"] for s in seeds if "baseline" in per_seed[s]}
@@ -191,6 +227,16 @@ def markdown(per_seed: dict, committed: dict, summary: dict, episodes: int) -> s
             lower = ", ".join(t["conditions_lower_than_committed"]) or "none"
             lines.append(f"- {name}: mean {t['mean_pct']:.1f} %; conditions below 8/10 on some seed: {below}; "
                          f"conditions whose mean is lower than the committed cells': {lower}")
+    spread = summary["checkpoint_spread"]
+    if spread:
+        lines += ["", "Each tail checkpoint alone (successes of 60; the amendment's descriptive measure):", "",
+                  "| seed | " + " | ".join(f"step {s}" for s in AVERAGE_STEPS) + " | range within the seed |",
+                  "|" + "---|" * (len(AVERAGE_STEPS) + 2)]
+        for seed, t in spread["totals"].items():
+            lines.append(f"| {seed} | " + " | ".join(str(t[str(s)]) for s in AVERAGE_STEPS)
+                         + f" | {spread['within_seed_range'][seed]} |")
+        lines.append("| range between seeds | " + " | ".join(str(spread["between_seeds_range"][str(s)])
+                                                          for s in AVERAGE_STEPS) + " | |")
     fa = summary["failure_analysis"]
     if fa:
         lines += ["", "Failure analysis of the last checkpoints (`benchmarks.keyframe_errors`, the same episodes): "
@@ -219,6 +265,8 @@ def main(argv=None) -> int:
     ap.add_argument("--report", type=Path, default=Path("outputs/seed_robustness/seed_robustness"),
                     help="path stem of the report (.json, .md)")
     ap.add_argument("--report-only", action="store_true", help="rewrite the report from what has finished")
+    ap.add_argument("--single-checkpoints", action="store_true",
+                    help="evaluate each tail checkpoint alone too (the rule's amendment)")
     args = ap.parse_args(argv)
     if not args.report_only:
         ready = [s for s in args.seeds if (Cell(SETTING, ROW, s).folder(args.out) / "train" / "checkpoints"
@@ -226,7 +274,8 @@ def main(argv=None) -> int:
         print(f"trainings finished for seeds {ready} of {args.seeds}", flush=True)
         slots = threading.Semaphore(args.jobs)
         with ThreadPoolExecutor(args.jobs) as pool:
-            for f in [pool.submit(seed_steps, args.out, s, args.episodes, slots) for s in ready]:
+            for f in [pool.submit(seed_steps, args.out, s, args.episodes, slots, args.single_checkpoints)
+                      for s in ready]:
                 f.result()
     per_seed = collected(args.out, args.seeds, args.episodes)
     committed = committed_cells(args.seeds)

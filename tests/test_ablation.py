@@ -202,3 +202,21 @@ def test_seed_robustness_failure_analysis_names_the_first_failing_keyframe():
     assert a["failed_per_drawer"] == {"bottom": "1/1", "top": "1/2"}
     assert a["matches_lerobot_eval"] == "2/3"
     assert set(fa) == {"small_body"}  # conditions without errors are left out
+
+
+def test_seed_robustness_checkpoint_spread_within_and_between_seeds():
+    from benchmarks import seed_robustness as sr
+
+    def seed_entry(totals_per_step: dict[int, int]) -> dict:  # totals of 60 spread over the conditions
+        by_step = {s: {c: [i < (t // 6 + (j < t % 6)) for i in range(10)] for j, c in enumerate(CONDITIONS)}
+                   for s, t in totals_per_step.items()}
+        return {"baseline": by_step.pop(2500), "checkpoints": by_step}
+
+    per_seed = {1000: seed_entry({1500: 40, 1750: 50, 2000: 45, 2250: 48, 2500: 51}),
+                1001: seed_entry({1500: 44, 1750: 44, 2000: 46, 2250: 47, 2500: 47}),
+                1002: {"baseline": seed_entry({2500: 55})["baseline"]}}  # its singles not evaluated: left out
+    spread = sr.checkpoint_spread(per_seed)
+    assert spread["totals"]["1000"] == {"1500": 40, "1750": 50, "2000": 45, "2250": 48, "2500": 51}
+    assert spread["within_seed_range"] == {"1000": 11, "1001": 3}
+    assert spread["between_seeds_range"] == {"1500": 4, "1750": 6, "2000": 1, "2250": 1, "2500": 4}
+    assert sr.checkpoint_spread({1002: per_seed[1002]}) == {}
