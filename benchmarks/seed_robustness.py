@@ -42,6 +42,8 @@ ANALYSIS_CONDITIONS = ("open_drawer", "random_color_frames", "random_color_full_
 CONDITION_TARGET = 8  # of 10, every condition on every seed
 AVERAGE_TARGET_PCT = 90.0
 COMMITTED = Path("docs/results/ablation.json")
+KEYFRAMES = ("pregrasp", "grasp")  # the keyframes the analysis reports (schema.EXPERT_KEYFRAME_NAMES' first two)
+GRASP_ERROR_BINS = ((3.0, "< 3"), (10.0, "3-10"), (float("inf"), ">= 10"))
 
 
 def seed_steps(out: Path, seed: int, episodes: int, slots: threading.Semaphore, singles: bool = False) -> None:
@@ -118,9 +120,28 @@ def targets(by_seed: dict[int, dict], committed: dict[int, dict]) -> dict:
             "conditions_lower_than_committed": lower}
 
 
+def step_medians(episodes: list[dict], k: int) -> dict | None:
+    """Median position (cm) and rotation (deg) error of the policy's k-th keyframe against the expert's."""
+    steps = [e["steps"][k] for e in episodes if len(e["steps"]) > k]
+    if not steps:
+        return None
+    return {"position_cm": float(np.median([s["position_cm"] for s in steps])),
+            "rotation_deg": float(np.median([s["rotation_deg"] for s in steps]))}
+
+
+def error_bin(episode: dict) -> str:
+    """How far the grasp keyframe was from the expert's: a near miss or another place altogether."""
+    if len(episode["steps"]) < 2:
+        return "no grasp"
+    cm = episode["steps"][1]["position_cm"]
+    return next(name for limit, name in GRASP_ERROR_BINS if cm < limit)
+
+
 def failure_analysis(per_seed: dict) -> dict:
-    """Per analysis condition, pooled over the seeds: failed episodes, the first failing keyframe and what was off,
-    the errors there, the failures per target drawer, and whether keyframe_errors' successes match lerobot-eval's."""
+    """Per analysis condition, pooled over the seeds: failed episodes, the pre-grasp and grasp errors of failed and
+    of successful episodes, how far off the failed grasps were, the failures per target drawer, and whether
+    keyframe_errors' successes match lerobot-eval's. (keyframe_errors' own "first step off tolerance" is kept in
+    the JSON; its 2 cm flags most successful pre-grasps too, so it does not tell failures apart.)"""
     out = {}
     for c in ANALYSIS_CONDITIONS:
         episodes = [(seed, e) for seed, s in per_seed.items() if "keyframe_errors" in s
@@ -128,21 +149,20 @@ def failure_analysis(per_seed: dict) -> dict:
         if not episodes:
             continue
         failed = [(seed, e) for seed, e in episodes if not e["success"]]
-        at_failure = []
-        for _, e in failed:
-            k = int(e["failure"].split()[1]) if e["failure"].startswith("step ") else None
-            if k is not None and k < len(e["steps"]):
-                at_failure.append((e["steps"][k]["position_cm"], e["steps"][k]["rotation_deg"]))
+        succeeded = [e for _, e in episodes if e["success"]]
         drawers = Counter(e["drawer"] for _, e in episodes)
         failed_drawers = Counter(e["drawer"] for _, e in failed)
         agree = [e["success"] == s["baseline"][c][i] for seed, s in per_seed.items()
                  if "baseline" in s and "keyframe_errors" in s
                  for i, e in enumerate(s["keyframe_errors"].get(c, []))]
         out[c] = {"episodes": len(episodes), "failed": len(failed),
-                  "failed_per_seed": {str(seed): sum(1 for s2, _ in failed if s2 == seed) for seed in per_seed},
-                  "first_failure": dict(Counter(e["failure"] for _, e in failed).most_common()),
-                  "median_position_cm_at_failure": float(np.median([p for p, _ in at_failure])) if at_failure else None,
-                  "median_rotation_deg_at_failure": float(np.median([r for _, r in at_failure])) if at_failure else None,
+                  "failed_per_seed": {str(seed): sum(1 for s2, _ in failed if s2 == seed) for seed, s in per_seed.items()
+                                      if c in s.get("keyframe_errors", {})},
+                  "first_step_off_tolerance": dict(Counter(e["failure"] for _, e in failed).most_common()),
+                  "median_error": {name: {"failed": step_medians([e for _, e in failed], k),
+                                          "succeeded": step_medians(succeeded, k)}
+                                   for k, name in enumerate(KEYFRAMES)},
+                  "failed_by_grasp_error_cm": dict(Counter(error_bin(e) for _, e in failed)),
                   "failed_per_drawer": {d: f"{failed_drawers.get(d, 0)}/{n}" for d, n in sorted(drawers.items())},
                   "matches_lerobot_eval": f"{sum(agree)}/{len(agree)}" if agree else None}
     return out
@@ -240,18 +260,22 @@ def markdown(per_seed: dict, committed: dict, summary: dict, episodes: int) -> s
     fa = summary["failure_analysis"]
     if fa:
         lines += ["", "Failure analysis of the last checkpoints (`benchmarks.keyframe_errors`, the same episodes): "
-                  "the first keyframe off tolerance (2 cm, 10 deg, gripper) in each failed episode, pooled over the "
-                  "seeds.", "",
-                  "| condition | failed | per seed | first failure (count) | median position / rotation error there "
-                  "| failed per target drawer | successes match lerobot-eval |", "|---|---|---|---|---|---|---|"]
+                  "the policy's keyframes against the expert's from the same start, median errors of the failed and "
+                  "of the successful episodes, pooled over the seeds.", "",
+                  "| condition | failed | per seed | pre-grasp error, failed / succeeded | grasp error, failed / "
+                  "succeeded | failed grasps by error (cm) | failed per target drawer | successes match lerobot-eval |",
+                  "|---|---|---|---|---|---|---|---|"]
+
+        def err(m: dict | None) -> str:
+            return f"{m['position_cm']:.1f} cm {m['rotation_deg']:.0f} deg" if m else "-"
+
         for c, a in fa.items():
-            where = "; ".join(f"{k} ({n})" for k, n in a["first_failure"].items()) or "-"
-            err = (f"{a['median_position_cm_at_failure']:.1f} cm / {a['median_rotation_deg_at_failure']:.1f} deg"
-                   if a["median_position_cm_at_failure"] is not None else "-")
+            errors = [" / ".join(err(a["median_error"][k][o]) for o in ("failed", "succeeded")) for k in KEYFRAMES]
+            bins = ", ".join(f"{name}: {a['failed_by_grasp_error_cm'][name]}" for _, name in GRASP_ERROR_BINS
+                             if name in a["failed_by_grasp_error_cm"]) or "-"
             drawers = ", ".join(f"{d} {v}" for d, v in a["failed_per_drawer"].items())
-            lines.append(f"| {c} | {a['failed']}/{a['episodes']} | "
-                         + " / ".join(a["failed_per_seed"].values()) + f" | {where} | {err} | {drawers} | "
-                         f"{a['matches_lerobot_eval'] or '-'} |")
+            lines.append(f"| {c} | {a['failed']}/{a['episodes']} | " + " / ".join(map(str, a["failed_per_seed"].values()))
+                         + f" | {errors[0]} | {errors[1]} | {bins} | {drawers} | {a['matches_lerobot_eval'] or '-'} |")
     return "\n".join(lines)
 
 

@@ -192,16 +192,21 @@ def test_seed_robustness_failure_analysis_names_the_first_failing_keyframe():
         return {"success": success, "drawer": drawer, "failure": failure, "steps": steps}
 
     errors = {"small_body": [episode(True, "top"), episode(False, "top", "step 1 (grasp): position", 3.5),
-                             episode(False, "bottom", "step 1 (grasp): position", 4.5)]}
+                             episode(False, "bottom", "step 1 (grasp): position", 24.5)]}
     baseline = {c: [True, False, True] for c in CONDITIONS}  # lerobot-eval saw episode 2 succeed
     fa = sr.failure_analysis({1000: {"baseline": baseline, "keyframe_errors": errors}})
     a = fa["small_body"]
     assert a["failed"] == 2 and a["episodes"] == 3 and a["failed_per_seed"] == {"1000": 2}
-    assert a["first_failure"] == {"step 1 (grasp): position": 2}
-    assert a["median_position_cm_at_failure"] == pytest.approx(4.0)
+    assert a["first_step_off_tolerance"] == {"step 1 (grasp): position": 2}
+    assert a["median_error"]["grasp"]["failed"]["position_cm"] == pytest.approx(14.0)
+    assert a["median_error"]["grasp"]["succeeded"] == {"position_cm": 1.0, "rotation_deg": 4.0}
+    assert a["failed_by_grasp_error_cm"] == {"3-10": 1, ">= 10": 1}
     assert a["failed_per_drawer"] == {"bottom": "1/1", "top": "1/2"}
     assert a["matches_lerobot_eval"] == "2/3"
     assert set(fa) == {"small_body"}  # conditions without errors are left out
+    per_seed = {1000: {"baseline": baseline, "keyframe_errors": errors}}
+    text = sr.markdown(per_seed, {}, sr.summarize(per_seed, {}, 3), 3)
+    assert "| small_body | 2/3 | 2 | " in text and "3-10: 1, >= 10: 1" in text
 
 
 def test_seed_robustness_checkpoint_spread_within_and_between_seeds():
