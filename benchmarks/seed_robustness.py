@@ -169,20 +169,22 @@ def failure_analysis(per_seed: dict) -> dict:
 
 
 def checkpoint_spread(per_seed: dict) -> dict:
-    """Totals of each tail checkpoint per seed (the last is the baseline's), the range within each seed, and the
-    range between seeds at each step; only seeds with every checkpoint evaluated."""
+    """Totals of each evaluated tail checkpoint per seed (the last is the baseline's); the range within each seed
+    whose every checkpoint was evaluated, and the range between seeds at each step every seed has."""
     def total(ok: dict) -> int:
         return sum(sum(v) for v in ok.values())
 
-    full = {s: {**{step: total(ok) for step, ok in e.get("checkpoints", {}).items()},
-                AVERAGE_STEPS[-1]: total(e["baseline"])}
-            for s, e in per_seed.items() if "baseline" in e and len(e.get("checkpoints", {})) == len(SINGLE_STEPS)}
-    if not full:
+    totals = {s: {**{step: total(ok) for step, ok in e.get("checkpoints", {}).items()},
+                  AVERAGE_STEPS[-1]: total(e["baseline"])}
+              for s, e in per_seed.items() if "baseline" in e and e.get("checkpoints")}
+    if not totals:
         return {}
-    return {"totals": {str(s): {str(k): v for k, v in t.items()} for s, t in full.items()},
-            "within_seed_range": {str(s): max(t.values()) - min(t.values()) for s, t in full.items()},
-            "between_seeds_range": {str(step): max(t[step] for t in full.values()) - min(t[step] for t in full.values())
-                                    for step in AVERAGE_STEPS}}
+    steps = [st for st in AVERAGE_STEPS if len(totals) == len(per_seed) and all(st in t for t in totals.values())]
+    return {"totals": {str(s): {str(k): v for k, v in sorted(t.items())} for s, t in totals.items()},
+            "within_seed_range": {str(s): max(t.values()) - min(t.values()) for s, t in totals.items()
+                                  if len(t) == len(AVERAGE_STEPS)},
+            "between_seeds_range": {str(st): max(t[st] for t in totals.values()) - min(t[st] for t in totals.values())
+                                    for st in steps}}
 
 
 def summarize(per_seed: dict, committed: dict, episodes: int) -> dict:
@@ -253,9 +255,9 @@ def markdown(per_seed: dict, committed: dict, summary: dict, episodes: int) -> s
                   "| seed | " + " | ".join(f"step {s}" for s in AVERAGE_STEPS) + " | range within the seed |",
                   "|" + "---|" * (len(AVERAGE_STEPS) + 2)]
         for seed, t in spread["totals"].items():
-            lines.append(f"| {seed} | " + " | ".join(str(t[str(s)]) for s in AVERAGE_STEPS)
-                         + f" | {spread['within_seed_range'][seed]} |")
-        lines.append("| range between seeds | " + " | ".join(str(spread["between_seeds_range"][str(s)])
+            lines.append(f"| {seed} | " + " | ".join(str(t.get(str(s), "not run")) for s in AVERAGE_STEPS)
+                         + f" | {spread['within_seed_range'].get(seed, '-')} |")
+        lines.append("| range between seeds | " + " | ".join(str(spread["between_seeds_range"].get(str(s), "-"))
                                                           for s in AVERAGE_STEPS) + " | |")
     fa = summary["failure_analysis"]
     if fa:

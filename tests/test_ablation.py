@@ -222,6 +222,15 @@ def test_seed_robustness_checkpoint_spread_within_and_between_seeds():
                 1002: {"baseline": seed_entry({2500: 55})["baseline"]}}  # its singles not evaluated: left out
     spread = sr.checkpoint_spread(per_seed)
     assert spread["totals"]["1000"] == {"1500": 40, "1750": 50, "2000": 45, "2250": 48, "2500": 51}
+    assert "1002" not in spread["totals"] and spread["between_seeds_range"] == {}  # a seed without its singles
+    both = {s: per_seed[s] for s in (1000, 1001)}
+    spread = sr.checkpoint_spread(both)
     assert spread["within_seed_range"] == {"1000": 11, "1001": 3}
     assert spread["between_seeds_range"] == {"1500": 4, "1750": 6, "2000": 1, "2250": 1, "2500": 4}
     assert sr.checkpoint_spread({1002: per_seed[1002]}) == {}
+    del both[1001]["checkpoints"][1500]  # one checkpoint not run: its total is missing, its seed has no range
+    spread = sr.checkpoint_spread(both)
+    assert "1500" not in spread["totals"]["1001"] and spread["within_seed_range"] == {"1000": 11}
+    assert "1500" not in spread["between_seeds_range"] and spread["between_seeds_range"]["2500"] == 4
+    text = sr.markdown(both, {}, sr.summarize(both, {}, 10), 10)
+    assert "| 1001 | not run | 44 | 46 | 47 | 47 | - |" in text
