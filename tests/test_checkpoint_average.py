@@ -38,7 +38,7 @@ def test_tail_is_the_last_forty_percent_of_the_run():
     assert tail_steps([1250, 2500]) == [2500]
 
 
-def test_average_is_the_mean_of_the_weights_and_acts(tiny_run, recorded_dataset, tmp_path):
+def test_average_is_the_mean_of_the_weights_and_loads_as_a_policy(tiny_run, recorded_dataset, tmp_path):
     from lerobot_peract3d.modeling_peract3d import PerAct3DPolicy
 
     assert saved_steps(tiny_run) == [2, 4, 6]
