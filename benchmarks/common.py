@@ -136,7 +136,12 @@ def evaluate(checkpoint: Path, condition: str, episodes: int, out: Path, seed: i
         cmd += [f"--policy.{a}" for a in policy_args]
         run(cmd, out.with_suffix(".log"), threads, slots)
         args_file.write_text(json.dumps(list(policy_args)))
-    metrics = json.loads(info.read_text())["per_task"][0]["metrics"]
+    return eval_successes(out)
+
+
+def eval_successes(out: Path) -> list[bool]:
+    """Per-episode successes of the lerobot-eval run written to `out`."""
+    metrics = json.loads((out / "eval_info.json").read_text())["per_task"][0]["metrics"]
     return [bool(s) for s in metrics["successes"]]
 
 

@@ -8,7 +8,7 @@ validation seeds.
 
 Per training seed whose training has finished, each step reused when done, one thread each, `--jobs` at once:
 1. `benchmarks.keyframe_errors` of the last checkpoint on the analysis conditions, the validation seeds the cells
-   are evaluated on (from 1000, seed offset 0): the first keyframe off tolerance in each failed episode.
+   are evaluated on (from 1000, seed offset 0): each keyframe's error against the expert's from the same start.
 2. `lerobot_peract3d.checkpoint_average` of the rule's steps, then `lerobot-eval` of it on every condition.
 The report (`--report` .json / .md) is written from what has finished: the committed ablation cells, this run's
 baseline cells and the averages per seed and condition, the paired difference average - baseline with the
@@ -28,9 +28,9 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.ablation import Cell
-from benchmarks.common import VALIDATION_SEED, evaluate, paired_difference, run
-from lerobot_peract3d.checkpoint_average import average
-from lerobot_peract3d.schema import CONDITIONS
+from benchmarks.common import VALIDATION_SEED, eval_successes, evaluate, paired_difference, run
+from lerobot_peract3d.checkpoint_average import average, default_out
+from lerobot_peract3d.schema import CONDITIONS, EXPERT_KEYFRAME_NAMES
 
 ROW = "w/ Masked Reconstruction"
 SETTING = "recipe"
@@ -42,7 +42,7 @@ ANALYSIS_CONDITIONS = ("open_drawer", "random_color_frames", "random_color_full_
 CONDITION_TARGET = 8  # of 10, every condition on every seed
 AVERAGE_TARGET_PCT = 90.0
 COMMITTED = Path("docs/results/ablation.json")
-KEYFRAMES = ("pregrasp", "grasp")  # the keyframes the analysis reports (schema.EXPERT_KEYFRAME_NAMES' first two)
+KEYFRAMES = EXPERT_KEYFRAME_NAMES[:2]  # the keyframes the analysis reports: pregrasp, grasp
 GRASP_ERROR_BINS = ((3.0, "< 3"), (10.0, "3-10"), (float("inf"), ">= 10"))
 
 
@@ -57,9 +57,9 @@ def seed_steps(out: Path, seed: int, episodes: int, slots: threading.Semaphore, 
         run([sys.executable, "-m", "benchmarks.keyframe_errors", "--checkpoint", str(last), "--episodes",
              str(episodes), "--conditions", *ANALYSIS_CONDITIONS, "--seed", str(VALIDATION_SEED), "--seed-offset", "0",
              "--out", str(errors)], folder / "keyframe_errors.log", threads=1, slots=slots)
-    model = run_dir / "checkpoints" / f"average_{AVERAGE_STEPS[0]:06d}-{AVERAGE_STEPS[-1]:06d}" / "pretrained_model"
+    model = default_out(run_dir, list(AVERAGE_STEPS))
     if not model.is_dir():
-        average(run_dir, list(AVERAGE_STEPS), model)
+        average(run_dir, list(AVERAGE_STEPS))
     for c in CONDITIONS:
         evaluate(model, c, episodes, folder / "tail_average" / f"eval_{c}", seed=VALIDATION_SEED, seed_offset=0,
                  threads=1, slots=slots)
@@ -72,11 +72,9 @@ def seed_steps(out: Path, seed: int, episodes: int, slots: threading.Semaphore, 
 
 def evaluated(folder: Path, episodes: int) -> dict | None:
     """Per condition successes of the lerobot-eval runs under `folder` (eval_<condition>), None until all ran."""
-    infos = {c: folder / f"eval_{c}" / "eval_info.json" for c in CONDITIONS}
-    if not all(p.is_file() for p in infos.values()):
+    if not all((folder / f"eval_{c}" / "eval_info.json").is_file() for c in CONDITIONS):
         return None
-    return {c: [bool(s) for s in json.loads(p.read_text())["per_task"][0]["metrics"]["successes"]][:episodes]
-            for c, p in infos.items()}
+    return {c: eval_successes(folder / f"eval_{c}")[:episodes] for c in CONDITIONS}
 
 
 def collected(out: Path, seeds: list[int], episodes: int) -> dict:

@@ -41,6 +41,11 @@ def tail_steps(steps: list[int], fraction: float = TAIL_FRACTION) -> list[int]:
     return [s for s in steps if s >= (1 - fraction) * steps[-1]]
 
 
+def default_out(run_dir: Path, steps: list[int]) -> Path:
+    """Where the average of `steps` goes unless told: checkpoints/average_FIRST-LAST/pretrained_model."""
+    return run_dir / "checkpoints" / f"average_{min(steps):06d}-{max(steps):06d}" / "pretrained_model"
+
+
 def average(run_dir: Path, steps: list[int], out: Path | None = None) -> Path:
     """Write the averaged policy folder (default checkpoints/average_FIRST-LAST/pretrained_model); its path."""
     import torch
@@ -81,7 +86,7 @@ def average(run_dir: Path, steps: list[int], out: Path | None = None) -> Path:
         metadata = dict(f.metadata() or {})
     metadata["averaged_steps"] = json.dumps(steps)
 
-    out = out or run_dir / "checkpoints" / f"average_{steps[0]:06d}-{steps[-1]:06d}" / "pretrained_model"
+    out = out or default_out(run_dir, steps)
     if out.exists():
         raise AverageError(f"{out} exists: remove it or pass another --out")
     out.parent.mkdir(parents=True, exist_ok=True)
