@@ -12,7 +12,8 @@ cell's recipe: table1's check). After each cell the report is rewritten (`--repo
 finished cell under `--out` and every finished cell of an earlier report (`--reuse`, default the committed
 docs/results/ablation.json, refused if its settings differ from today's), so an interrupted grid keeps what it
 finished and several processes can share `--out` on disjoint cells; a progress line per cell gives the time it
-took and an ETA.
+took and an ETA. `--train-arg KEY=VALUE` trains every cell with a policy field overridden (a candidate recipe);
+its cells are reused only by a run with the same overrides.
 
 The report: success per cell and condition; per setting, each row's mean and range over seeds; the paired
 difference of each reconstruction row against PerAct (same training seeds, same episode seeds) with a 95%
@@ -93,6 +94,7 @@ def cell_steps(setting: str, budget: float) -> int:
 def is_finished_as_asked(cell_result: dict, args: argparse.Namespace) -> bool:
     """A finished cell of this run's budget, with --episodes episodes of every condition asked for."""
     return (cell_result["steps"] == cell_steps(cell_result["setting"], args.budget)
+            and cell_result.get("train_args", []) == args.train_arg
             and all(len(cell_result["successes"].get(c, [])) == args.episodes for c in args.conditions))
 
 
@@ -132,7 +134,7 @@ def run_cell(cell: Cell, args: argparse.Namespace, slots: threading.Semaphore) -
     folder = cell.folder(args.out)
     result_json = folder / "cell.json"
     config = ROWS[cell.row][0]
-    extra = train_args(setting, steps)
+    extra = train_args(setting, steps) + args.train_arg
     recipe = training_recipe(config, setting.data(), extra)
     train_dir = folder / "train"
     last = train_dir / "checkpoints" / f"{steps:06d}"
@@ -159,7 +161,7 @@ def run_cell(cell: Cell, args: argparse.Namespace, slots: threading.Semaphore) -
         run([sys.executable, "-m", "benchmarks.reconstruction_quality", str(model), "--demos",
              str(args.quality_demos), "--json", str(quality_json)], folder / "reconstruction_quality.log",
             threads=1, slots=slots)
-    result = {"setting": cell.setting, "row": cell.row, "seed": cell.seed, "steps": steps,
+    result = {"setting": cell.setting, "row": cell.row, "seed": cell.seed, "steps": steps, "train_args": args.train_arg,
               "train_seconds": train_seconds, "cell_seconds": time.perf_counter() - start,
               "successes": {c: [bool(s) for s in ok] for c, ok in successes.items()},
               "reconstruction_quality": json.loads(quality_json.read_text())}
@@ -302,6 +304,7 @@ def write_report(cells: list[dict], args: argparse.Namespace) -> None:
     summary = summarize(cells, args.conditions)
     args.report.parent.mkdir(parents=True, exist_ok=True)
     report = {"episodes_per_condition": args.episodes, "validation_seed": VALIDATION_SEED, "budget": args.budget,
+              "train_args": args.train_arg,
               "conditions": args.conditions,
               "settings": {s: SETTINGS[s].__dict__ for s in dict.fromkeys(c["setting"] for c in cells)},
               "cells": cells, "summary": summary}
@@ -331,6 +334,8 @@ def main(argv=None) -> int:
     ap.add_argument("--jobs", type=int, default=2, help="steps at once, one thread each")
     ap.add_argument("--save-freq", type=int, default=None,
                     help="a checkpoint every this many training steps (default: the last only)")
+    ap.add_argument("--train-arg", action="append", default=[], metavar="KEY=VALUE",
+                    help="a policy field every cell trains with (lerobot-train --policy.KEY=VALUE); repeatable")
     ap.add_argument("--out", type=Path, default=Path("outputs/ablation"))
     ap.add_argument("--report", type=Path, default=Path("outputs/ablation/ablation"),
                     help="path stem of the report (.json, .md, .png)")

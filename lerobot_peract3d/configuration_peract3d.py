@@ -17,6 +17,7 @@ from lerobot.optim import AdamWConfig, OptimizerConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 
 from lerobot_peract3d import schema
+from lerobot_peract3d.augmentation import COLOR_MODES
 
 RECONSTRUCTION_MODES = ("none", "full", "masked")
 OBJECTIVES = ("policy", "pretrain")
@@ -26,9 +27,11 @@ MAX_TRANSLATION_WINDOW_CM = 15.0  # 3 patches: the window reads the inference_pa
 # the fields with a set of values, and those with a range: (low, high, "[]" closed or "()" open at each end)
 _CHOICES = {"reconstruction": RECONSTRUCTION_MODES, "objective": OBJECTIVES, "mask_scope": MASK_SCOPES,
             "n_obs_steps": (1,),  # the current frame
-            "inference_shifts": INFERENCE_SHIFTS, "depth_unit": (None, *schema.DEPTH_UNITS)}
+            "inference_shifts": INFERENCE_SHIFTS, "depth_unit": (None, *schema.DEPTH_UNITS),
+            "aug_color_mode": COLOR_MODES}
 _RANGES = {"inference_patches": (1, float("inf"), "[)"), "local_readout_dim": (1, float("inf"), "[)"),
            "translation_window_cm": (0.0, MAX_TRANSLATION_WINDOW_CM, "[]"), "aug_color_prob": (0.0, 1.0, "[]"),
+           "aug_color_cell_min_m": (0.0, float("inf"), "[)"),
            "aug_color_gain": (0.0, float("inf"), "[)"), "aug_color_shift": (0.0, float("inf"), "[)"),
            "aug_finger_m": (0.0, schema.FINGER_TRAVEL_M, "[]"), "occupancy_class_weight": (0.0, 1.0, "()"),
            "patch_occupancy_class_weight": (0.0, 1.0, "()")}
@@ -113,7 +116,12 @@ class PerAct3DConfig(PreTrainedConfig):
         aug_color_prob: probability a training sample is recoloured (0: off, PerAct's recipe); needs `augment`.
             0.5 was chosen on the validation seeds (docs/experiments.md).
         aug_color_cell_m: edge of the world-aligned cells that each get their own colour transform, metres
-            (<= 0: one transform per sample).
+            (<= 0: one transform per sample); with aug_color_cell_min_m, the largest edge.
+        aug_color_cell_min_m: > 0: each recoloured sample draws its cell edge from U(aug_color_cell_min_m,
+            aug_color_cell_m), so parts of any size between change as one (0: every cell aug_color_cell_m).
+        aug_color_mode: a cell's transform: "gain_shift" (per-channel gain and shift about its own colour) or
+            "recolor" (its mean colour moved to one drawn uniformly from the RGB cube, the colours about the mean
+            scaled by the gain; aug_color_shift unused).
         aug_color_gain, aug_color_shift: per-channel gain U(1 +- gain) and shift U(+-shift), in [0, 1] colour
             units; the defaults take mid-grey anywhere from black to white.
         aug_finger_m: a closed gripper's finger positions in the proprio move apart or together by
@@ -193,6 +201,8 @@ class PerAct3DConfig(PreTrainedConfig):
     aug_color_cell_m: float = 0.1
     aug_color_gain: float = 0.5
     aug_color_shift: float = 0.25
+    aug_color_cell_min_m: float = 0.0
+    aug_color_mode: str = "gain_shift"
     aug_finger_m: float = 0.01
 
     optimizer_lr: float = 1e-3
@@ -214,6 +224,9 @@ class PerAct3DConfig(PreTrainedConfig):
         if self.objective == "pretrain" and self.reconstruction == "none":
             raise ValueError('objective="pretrain" trains the reconstruction alone: set reconstruction to "masked" '
                              'or "full"')
+        if self.aug_color_cell_min_m > 0 and not self.aug_color_cell_min_m <= self.aug_color_cell_m:
+            raise ValueError(f"aug_color_cell_min_m {self.aug_color_cell_min_m} needs aug_color_cell_m >= it (the "
+                             f"largest cell edge); got aug_color_cell_m {self.aug_color_cell_m}")
         if self.voxel_size % self.patch_size:
             raise ValueError(f"voxel_size {self.voxel_size} must be a multiple of patch_size {self.patch_size}")
         if self.scene_bounds is not None:

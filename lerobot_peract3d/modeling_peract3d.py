@@ -210,7 +210,7 @@ class PerAct3DPolicy(PreTrainedPolicy):
         points, colors, valid, proprio, tasks = self._observation(batch)
         action = self._training_action(batch, points.device) if with_action else None
         if self.training and cfg.augment:
-            points, colors, proprio, action = self._augment(points, colors, proprio, action)
+            points, colors, proprio, action = self._augment(points, colors, valid, proprio, action)
         vox = self.voxelizer(points, colors, valid)
         hidden = None
         if self.training and cfg.reconstruction == "masked":
@@ -231,7 +231,7 @@ class PerAct3DPolicy(PreTrainedPolicy):
         self.codec.check(action)
         return action
 
-    def _augment(self, points: Tensor, colors: Tensor, proprio: Tensor, action: Tensor | None):
+    def _augment(self, points: Tensor, colors: Tensor, valid: Tensor, proprio: Tensor, action: Tensor | None):
         """PerAct's SE(3) augmentation of the scene and its action together, then colour and finger augmentation.
         Without an action (pretraining) the scene turns about the workspace's centre."""
         cfg = self.config
@@ -242,7 +242,7 @@ class PerAct3DPolicy(PreTrainedPolicy):
         else:
             points, action = se3_augment(points, action, cfg.scene_bounds, self.aug_params)
         if cfg.aug_color_prob > 0:
-            colors = color_augment(points, colors, cfg.scene_bounds, self.aug_params)
+            colors = color_augment(points, colors, cfg.scene_bounds, self.aug_params, valid=valid)
         if cfg.aug_finger_m > 0:
             proprio = finger_augment(proprio, self.aug_params)
         return points, colors, proprio, action

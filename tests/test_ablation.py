@@ -84,7 +84,8 @@ def test_finished_cells_hold_this_budget_and_these_episodes(tmp_path):
     write("full_reconstruction", {**cell("paper", "w/ Full Reconstruction", 1000, 7), "steps": 10})
     short = cell("paper", "w/ Masked Reconstruction", 1000, 7, episodes=5)
     write("masked_reconstruction", short)
-    args = argparse.Namespace(out=tmp_path, budget=1.0, episodes=10, conditions=list(CONDITIONS), reuse=None)
+    args = argparse.Namespace(out=tmp_path, budget=1.0, episodes=10, conditions=list(CONDITIONS), reuse=None,
+                              train_arg=[])
     found = [(c["setting"], c["row"]) for c in ablation.finished_cells(args, []) if c["setting"] == "paper"]
     assert found == [("paper", "PerAct")]
     reusable = [row for row in ablation.ROWS
@@ -94,6 +95,13 @@ def test_finished_cells_hold_this_budget_and_these_episodes(tmp_path):
     args.budget, args.episodes = 0.004, 5
     assert not ablation.is_finished_as_asked(cell("paper", "PerAct", 1000, 7), args)
     assert ablation.is_finished_as_asked({**short, "steps": 10}, args)
+    # a candidate's cells (--train-arg) and the recipe's never stand in for each other
+    candidate = {**cell("paper", "PerAct", 1000, 7), "train_args": ["aug_color_mode=recolor"]}
+    args.budget, args.episodes = 1.0, 10
+    assert not ablation.is_finished_as_asked(candidate, args)
+    args.train_arg = ["aug_color_mode=recolor"]
+    assert ablation.is_finished_as_asked(candidate, args)
+    assert not ablation.is_finished_as_asked(cell("paper", "PerAct", 1000, 7), args)
 
 
 def test_an_earlier_reports_cells_are_reused_only_as_that_report_ran_them(tmp_path):
@@ -107,7 +115,8 @@ def test_an_earlier_reports_cells_are_reused_only_as_that_report_ran_them(tmp_pa
               "settings": {"recipe": json.loads(json.dumps(ablation.SETTINGS["recipe"].__dict__))}}
     path = tmp_path / "report.json"
     path.write_text(json.dumps(report))
-    args = argparse.Namespace(out=tmp_path / "out", budget=1.0, episodes=10, conditions=list(CONDITIONS), reuse=path)
+    args = argparse.Namespace(out=tmp_path / "out", budget=1.0, episodes=10, conditions=list(CONDITIONS), reuse=path,
+                              train_arg=[])
     taken = ablation.reported_cells(args)
     assert [(c["seed"], len(c["successes"]["open_drawer"])) for c in taken] == [(1000, 10)]  # 1001 ran 5 episodes
     assert ablation.reusable_cell(ablation.Cell("recipe", "PerAct", 1000), args, taken) == taken[0]

@@ -3,6 +3,7 @@
 import math
 from dataclasses import replace
 
+import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
@@ -88,6 +89,86 @@ def test_color_augment_probability_zero_one_and_one_cell():
     a = color_augment(points, colors, schema.WORKSPACE_BOUNDS, COLOR, generator=torch.Generator().manual_seed(3))
     b = color_augment(points, colors, schema.WORKSPACE_BOUNDS, COLOR, generator=torch.Generator().manual_seed(3))
     torch.testing.assert_close(a, b)  # seeded -> deterministic
+
+
+RECOLOR = replace(COLOR, color_mode="recolor", color_gain=0.0)
+BEIGE = (0.78, 0.72, 0.62)  # the drawer world's training body colour, in [0, 1]
+
+
+def _two_colour_cells(n_samples: int, g: torch.Generator):
+    """(n, 400, 3) points in 8 cells of 10 cm, each cell half beige and half dark grey, as [-1, 1] colours."""
+    lo = torch.tensor(schema.WORKSPACE_BOUNDS[:3])
+    centres = lo + 0.05 + 0.1 * torch.tensor([[i, j, k] for i in (0, 3) for j in (0, 4) for k in (1, 5)])  # (8, 3)
+    points = (centres[:, None] + (torch.rand(n_samples, 8, 50, 3, generator=g) - 0.5) * 0.09).reshape(n_samples, 400, 3)
+    c01 = torch.tensor([BEIGE, (0.25, 0.25, 0.27)]).repeat_interleave(25, 0).repeat(8, 1)  # (400, 3)
+    return points, (c01 * 2 - 1).expand(n_samples, -1, -1).clone()
+
+
+def test_recolor_moves_each_cells_mean_anywhere_in_the_cube_and_keeps_its_contrast():
+    g = torch.Generator().manual_seed(0)
+    points, colors = _two_colour_cells(64, g)
+    new = color_augment(points, colors, schema.WORKSPACE_BOUNDS, RECOLOR, generator=g)
+    old01, new01 = ((colors + 1) / 2).reshape(64, 8, 50, 3), ((new + 1) / 2).reshape(64, 8, 50, 3)
+    # gain 0: inside a cell the colours keep their differences wherever no channel was clamped
+    unclamped = ((new01 > 0) & (new01 < 1)).all(-1).all(-1)  # (64, 8) cells without a clamped point
+    assert unclamped.sum() > 30  # a beige/dark-grey cell clamps unless every channel's new mean is mid-range
+    diff = (new01 - new01[..., :1, :]) - (old01 - old01[..., :1, :])
+    torch.testing.assert_close(diff[unclamped], torch.zeros_like(diff[unclamped]), atol=1e-5, rtol=0)
+    # the cells' new means cover the RGB cube, far from beige, where gain and shift about beige cannot go
+    means = new01[unclamped].mean(1)  # (K, 3)
+    assert means.min() < 0.25 and means.max() > 0.75
+    # a beige part: gain and shift keep its red channel >= 0.78 * 0.5 - 0.25; recolor gives it any colour
+    beige = torch.tensor(BEIGE).mul(2).sub(1).expand_as(colors).clone()
+    shifted = (color_augment(points, beige, schema.WORKSPACE_BOUNDS, COLOR, generator=g) + 1) / 2
+    assert shifted[..., 0].min() >= 0.78 * 0.5 - 0.25 - 1e-6
+    recoloured = (color_augment(points, beige, schema.WORKSPACE_BOUNDS, RECOLOR, generator=g) + 1) / 2
+    assert recoloured[..., 0].min() < 0.05 and recoloured[..., 2].max() > 0.95
+    assert abs(float(recoloured.mean()) - 0.5) < 0.05  # uniform over the cube
+
+
+def test_recolor_mean_ignores_invalid_points_and_points_outside_the_bounds():
+    g = torch.Generator().manual_seed(1)
+    points, colors = _two_colour_cells(4, g)
+    extra_points = points[:, :10] + 0.001  # in the same cells
+    outside = points[:, :5].clone()
+    outside[..., 0] = schema.WORKSPACE_BOUNDS[3] + 0.5  # beyond x max: clamped into an edge cell
+    wild = torch.ones(4, 15, 3)  # white
+    all_points = torch.cat([points, extra_points, outside], 1)
+    all_colors = torch.cat([colors, wild], 1)
+    valid = torch.ones(4, all_points.shape[1], dtype=torch.bool)
+    valid[:, 400:410] = False
+    a = color_augment(points, colors, schema.WORKSPACE_BOUNDS, RECOLOR, generator=torch.Generator().manual_seed(5))
+    b = color_augment(all_points, all_colors, schema.WORKSPACE_BOUNDS, RECOLOR,
+                      generator=torch.Generator().manual_seed(5), valid=valid)
+    torch.testing.assert_close(b[:, :400], a, atol=1e-6, rtol=0)
+
+
+def test_color_cell_min_draws_each_samples_cell_edge():
+    g = torch.Generator().manual_seed(2)
+    # 400 points of one colour along a 0.4 m line in x: a sample's distinct colours = cells the line crosses
+    lo = torch.tensor(schema.WORKSPACE_BOUNDS[:3])
+    line = lo + torch.tensor([0.3, 0.5, 0.5]) + torch.linspace(0, 0.399, 400)[:, None] * torch.tensor([1.0, 0, 0])
+    points, colors = line.expand(128, -1, -1).clone(), torch.zeros(128, 400, 3)
+    params = replace(RECOLOR, color_cell_m=0.4, color_cell_min_m=0.05)
+    new = color_augment(points, colors, schema.WORKSPACE_BOUNDS, params, generator=g)
+    distinct = torch.tensor([len(torch.unique(s, dim=0)) for s in new])  # (128,)
+    assert distinct.min() <= 2 and distinct.max() >= 7  # cells from 5 to 40 cm
+    fixed = color_augment(points, colors, schema.WORKSPACE_BOUNDS, replace(params, color_cell_min_m=0.0, color_cell_m=0.1),
+                          generator=g)
+    assert set(torch.tensor([len(torch.unique(s, dim=0)) for s in fixed]).tolist()) <= {4, 5}
+    a = color_augment(points, colors, schema.WORKSPACE_BOUNDS, params, generator=torch.Generator().manual_seed(3))
+    b = color_augment(points, colors, schema.WORKSPACE_BOUNDS, params, generator=torch.Generator().manual_seed(3))
+    torch.testing.assert_close(a, b)  # seeded -> deterministic
+
+
+def test_color_mode_and_cell_range_are_checked():
+    with pytest.raises(ValueError, match="aug_color_mode"):
+        PerAct3DConfig(device="cpu", aug_color_mode="hue")
+    with pytest.raises(ValueError, match="aug_color_cell_min_m 0.5"):
+        PerAct3DConfig(device="cpu", aug_color_cell_min_m=0.5, aug_color_cell_m=0.4)
+    with pytest.raises(ValueError, match="color_mode"):
+        color_augment(torch.zeros(1, 2, 3), torch.zeros(1, 2, 3), schema.WORKSPACE_BOUNDS,
+                      replace(COLOR, color_mode="hue"))
 
 
 def test_finger_augment_moves_closed_fingers_only_within_range_and_travel():
