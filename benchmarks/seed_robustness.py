@@ -6,13 +6,19 @@ validation seeds.
         --save-freq 250 --out outputs/seed_robustness --reuse none       # the baseline cells, 250-step checkpoints
     python -m benchmarks.seed_robustness --out outputs/seed_robustness    # analysis, candidate, report
 
+A candidate recipe (docs/results/decision_rules/decision_rule_recolor.txt) trains with `benchmarks.ablation
+--train-arg ...` into its own --out, and `--baseline outputs/seed_robustness` compares its tail averages with the
+recipe's instead of with its own last checkpoints.
+
 Per training seed whose training has finished, each step reused when done, one thread each, `--jobs` at once:
-1. `benchmarks.keyframe_errors` of the last checkpoint on the analysis conditions, the validation seeds the cells
-   are evaluated on (from 1000, seed offset 0): each keyframe's error against the expert's from the same start.
-2. `lerobot_peract3d.checkpoint_average` of the rule's steps, then `lerobot-eval` of it on every condition.
+1. `lerobot_peract3d.checkpoint_average` of the rule's steps, then `lerobot-eval` of it on every condition (and of
+   each tail checkpoint alone with `--single-checkpoints`).
+2. Then `benchmarks.keyframe_errors` of the last checkpoint on the analysis conditions, the validation seeds the
+   cells are evaluated on (from 1000, seed offset 0): each keyframe's error against the expert's from the same start.
 The report (`--report` .json / .md) is written from what has finished: the committed ablation cells, this run's
-baseline cells and the averages per seed and condition, the paired difference average - baseline with the
-ablation's bootstrap interval, the rule's reading and the issue's targets, and the failure analysis.
+cells and averages per seed and condition, the paired difference (average - last checkpoint, or average - the
+baseline run's average) with the ablation's bootstrap interval, the rule's reading and the issue's targets, and the
+failure analysis.
 """
 
 from __future__ import annotations
@@ -39,6 +45,7 @@ AVERAGE_STEPS = (1500, 1750, 2000, 2250, 2500)
 SINGLE_STEPS = AVERAGE_STEPS[:-1]  # the amendment: each tail checkpoint alone (the last is the baseline's)
 ANALYSIS_CONDITIONS = ("open_drawer", "random_color_frames", "random_color_full_body", "random_texture_frame",
                        "small_body")
+FRAME_CONDITIONS = ("random_color_frames", "random_color_full_body", "random_texture_frame")  # the frame's looks
 CONDITION_TARGET = 8  # of 10, every condition on every seed
 AVERAGE_TARGET_PCT = 90.0
 COMMITTED = Path("docs/results/ablation.json")
@@ -46,17 +53,11 @@ KEYFRAMES = EXPERT_KEYFRAME_NAMES[:2]  # the keyframes the analysis reports: pre
 GRASP_ERROR_BINS = ((3.0, "< 3"), (10.0, "3-10"), (float("inf"), ">= 10"))
 
 
-def seed_steps(out: Path, seed: int, episodes: int, slots: threading.Semaphore, singles: bool = False) -> None:
-    """The analysis and the candidate of one training seed whose training has finished; with `singles`, the
-    tail checkpoints alone too."""
+def evaluate_seed(out: Path, seed: int, episodes: int, slots: threading.Semaphore, singles: bool = False) -> None:
+    """The candidate of one training seed whose training has finished; with `singles`, the tail checkpoints alone
+    too."""
     folder = Cell(SETTING, ROW, seed).folder(out)
     run_dir = folder / "train"
-    last = run_dir / "checkpoints" / f"{AVERAGE_STEPS[-1]:06d}" / "pretrained_model"
-    errors = folder / "keyframe_errors.json"
-    if not errors.is_file():
-        run([sys.executable, "-m", "benchmarks.keyframe_errors", "--checkpoint", str(last), "--episodes",
-             str(episodes), "--conditions", *ANALYSIS_CONDITIONS, "--seed", str(VALIDATION_SEED), "--seed-offset", "0",
-             "--out", str(errors)], folder / "keyframe_errors.log", threads=1, slots=slots)
     model = default_out(run_dir, list(AVERAGE_STEPS))
     if not model.is_dir():
         average(run_dir, list(AVERAGE_STEPS))
@@ -68,6 +69,17 @@ def seed_steps(out: Path, seed: int, episodes: int, slots: threading.Semaphore, 
             evaluate(run_dir / "checkpoints" / f"{step:06d}" / "pretrained_model", c, episodes,
                      folder / f"checkpoint_{step:06d}" / f"eval_{c}", seed=VALIDATION_SEED, seed_offset=0, threads=1,
                      slots=slots)
+
+
+def analyse_seed(out: Path, seed: int, episodes: int, slots: threading.Semaphore) -> None:
+    """The failure analysis of one training seed's last checkpoint."""
+    folder = Cell(SETTING, ROW, seed).folder(out)
+    last = folder / "train" / "checkpoints" / f"{AVERAGE_STEPS[-1]:06d}" / "pretrained_model"
+    errors = folder / "keyframe_errors.json"
+    if not errors.is_file():
+        run([sys.executable, "-m", "benchmarks.keyframe_errors", "--checkpoint", str(last), "--episodes",
+             str(episodes), "--conditions", *ANALYSIS_CONDITIONS, "--seed", str(VALIDATION_SEED), "--seed-offset", "0",
+             "--out", str(errors)], folder / "keyframe_errors.log", threads=1, slots=slots)
 
 
 def evaluated(folder: Path, episodes: int) -> dict | None:
@@ -185,25 +197,46 @@ def checkpoint_spread(per_seed: dict) -> dict:
                                     for st in steps}}
 
 
-def summarize(per_seed: dict, committed: dict, episodes: int) -> dict:
+def train_args(out: Path, seeds: list[int]) -> list[str]:
+    """The policy overrides this run's cells trained with (benchmarks.ablation --train-arg; [] for the recipe)."""
+    found = {tuple(json.loads(p.read_text()).get("train_args", [])) for s in seeds
+             if (p := Cell(SETTING, ROW, s).folder(out) / "cell.json").is_file()}
+    if len(found) > 1:
+        raise RuntimeError(f"{out} holds cells trained with different --train-arg: {sorted(found)}")
+    return list(found.pop()) if found else []
+
+
+def summarize(per_seed: dict, committed: dict, episodes: int, reference: dict | None = None) -> dict:
+    """The reading of the tail average against this run's last checkpoints, or against `reference` (by seed, the
+    baseline run's tail averages) for a candidate recipe."""
     seeds = sorted(per_seed)
-    done = [s for s in seeds if {"baseline", "tail_average"} <= per_seed[s].keys()]
+    against_baseline_run = reference is not None
+    if reference is None:
+        reference = {s: per_seed[s]["baseline"] for s in seeds if "baseline" in per_seed[s]}
+    done = [s for s in seeds if "tail_average" in per_seed[s] and s in reference]
     summary = {"seeds": seeds, "paired_seeds": done, "episodes_per_condition": episodes,
                "average_steps": list(AVERAGE_STEPS), "failure_analysis": failure_analysis(per_seed),
                "checkpoint_spread": checkpoint_spread(per_seed)}
     if committed and len(committed) == len(seeds):
         summary["committed_targets"] = targets(committed, committed)
-    baseline = {s: per_seed[s]["baseline"] for s in seeds if "baseline" in per_seed[s]}
-    if len(baseline) == len(seeds):
-        summary["baseline_targets"] = targets(baseline, committed)
+    last = {s: per_seed[s]["baseline"] for s in seeds if "baseline" in per_seed[s]}
+    if len(last) == len(seeds):
+        summary["baseline_targets"] = targets(last, committed)
     if len(done) < len(seeds):
         summary["reading"] = "partial"
         return summary
+    baseline = {s: reference[s] for s in seeds}
     candidate = {s: per_seed[s]["tail_average"] for s in seeds}
     summary["tail_average_targets"] = targets(candidate, committed)
-    matrix = {name: np.array([[x for c in CONDITIONS for x in d[s][c]] for s in seeds], dtype=float)
-              for name, d in (("baseline", baseline), ("tail_average", candidate))}
+
+    def as_matrix(d: dict, conditions=CONDITIONS) -> np.ndarray:
+        return np.array([[x for c in conditions for x in d[s][c]] for s in seeds], dtype=float)
+
+    matrix = {"baseline": as_matrix(baseline), "tail_average": as_matrix(candidate)}
     diff = paired_difference(matrix["tail_average"], matrix["baseline"], np.random.default_rng(0))
+    if against_baseline_run:
+        summary["frame_conditions_paired"] = paired_difference(
+            as_matrix(candidate, FRAME_CONDITIONS), as_matrix(baseline, FRAME_CONDITIONS), np.random.default_rng(0))
     low, high = diff["ci95"]
     totals = {name: [int(m[i].sum()) for i in range(len(seeds))] for name, m in matrix.items()}
     verdict = "helps" if low > 0 else "hurts" if high < 0 else "no difference we can detect"
@@ -213,13 +246,19 @@ def summarize(per_seed: dict, committed: dict, episodes: int) -> dict:
     return summary
 
 
-def markdown(per_seed: dict, committed: dict, summary: dict, episodes: int) -> str:
+def markdown(per_seed: dict, committed: dict, summary: dict, episodes: int, reference: dict | None = None,
+             candidate: list[str] = ()) -> str:
+    """The report; with `reference` (the baseline run's tail averages) this run is the candidate trained with the
+    policy overrides `candidate`."""
+    which = f"candidate ({' '.join(candidate)}) " if reference is not None else ""
     lines = [f"Closed loop on the validation seeds {VALIDATION_SEED}-{VALIDATION_SEED + episodes - 1} "
              f"(`--env.seed_offset=0`), {episodes} episodes per condition; successes per seed. Row: {ROW}, the "
              f"recipe's 10 demos. Tail average: the mean of the weights at steps {', '.join(map(str, AVERAGE_STEPS))}.",
              "", "| policy | seed | " + " | ".join(CONDITIONS) + " | total |", "|" + "---|" * (len(CONDITIONS) + 3)]
     sources = [("committed last checkpoint (another machine)", committed)]
-    sources += [(name, {s: v[key] for s, v in per_seed.items() if key in v})
+    if reference is not None:
+        sources.append(("recipe, tail average (baseline)", reference))
+    sources += [(which + name, {s: v[key] for s, v in per_seed.items() if key in v})
                 for name, key in (("last checkpoint (this machine)", "baseline"), ("tail average", "tail_average"))]
     for name, by_seed in sources:
         for seed in sorted(by_seed):
@@ -232,15 +271,22 @@ def markdown(per_seed: dict, committed: dict, summary: dict, episodes: int) -> s
                      "nothing is read yet.")
     else:
         p = summary["paired"]
-        lines += [f"Tail average - last checkpoint: {p['mean_points']:+.1f} points [{p['ci95'][0]:+.1f}, "
+        compared = ("Candidate's tail average - the recipe's tail average" if reference is not None
+                    else "Tail average - last checkpoint")
+        lines += [f"{compared}: {p['mean_points']:+.1f} points [{p['ci95'][0]:+.1f}, "
                   f"{p['ci95'][1]:+.1f}] over {len(summary['seeds'])} seeds (per seed "
                   f"{', '.join(f'{x:+.1f}' for x in p['per_seed_points'])}); totals per seed "
-                  f"{summary['totals']['baseline']} -> {summary['totals']['tail_average']}.",
-                  f"By the rule: {summary['reading']}; {'adopted' if summary['adopted'] else 'not adopted'}."]
+                  f"{summary['totals']['baseline']} -> {summary['totals']['tail_average']}."]
+        if "frame_conditions_paired" in summary:
+            f = summary["frame_conditions_paired"]
+            lines.append(f"The same over the frame's appearance conditions ({', '.join(FRAME_CONDITIONS)}; "
+                         f"descriptive): {f['mean_points']:+.1f} points [{f['ci95'][0]:+.1f}, {f['ci95'][1]:+.1f}].")
+        lines.append(f"By the rule: {summary['reading']}; {'adopted' if summary['adopted'] else 'not adopted'}.")
     lines += ["", "The issue's targets (every condition >= 8/10 on every seed; mean >= 90 %; no condition's mean lower "
               "than the committed cells'):", ""]
-    for key, name in (("committed_targets", "committed cells"), ("baseline_targets", "last checkpoint, this machine"),
-                      ("tail_average_targets", "tail average")):
+    for key, name in (("committed_targets", "committed cells"),
+                      ("baseline_targets", which + "last checkpoint, this machine"),
+                      ("tail_average_targets", which + "tail average")):
         if key in summary:
             t = summary[key]
             below = "; ".join(f"{c} {v}" for c, v in t["below_8"].items()) or "none"
@@ -288,6 +334,9 @@ def main(argv=None) -> int:
     ap.add_argument("--jobs", type=int, default=1, help="steps at once, one thread each")
     ap.add_argument("--report", type=Path, default=Path("outputs/seed_robustness/seed_robustness"),
                     help="path stem of the report (.json, .md)")
+    ap.add_argument("--baseline", type=Path, default=None,
+                    help="the recipe's run (its --out): this run is a candidate, its tail averages paired with that "
+                         "run's")
     ap.add_argument("--report-only", action="store_true", help="rewrite the report from what has finished")
     ap.add_argument("--single-checkpoints", action="store_true",
                     help="evaluate each tail checkpoint alone too (the rule's amendment)")
@@ -297,19 +346,31 @@ def main(argv=None) -> int:
                                             / f"{AVERAGE_STEPS[-1]:06d}").is_dir()]
         print(f"trainings finished for seeds {ready} of {args.seeds}", flush=True)
         slots = threading.Semaphore(args.jobs)
-        with ThreadPoolExecutor(args.jobs) as pool:
-            for f in [pool.submit(seed_steps, args.out, s, args.episodes, slots, args.single_checkpoints)
+        with ThreadPoolExecutor(args.jobs) as pool:  # every evaluation first, then the analysis
+            for f in [pool.submit(evaluate_seed, args.out, s, args.episodes, slots, args.single_checkpoints)
                       for s in ready]:
+                f.result()
+            for f in [pool.submit(analyse_seed, args.out, s, args.episodes, slots) for s in ready]:
                 f.result()
     per_seed = collected(args.out, args.seeds, args.episodes)
     committed = committed_cells(args.seeds)
-    summary = summarize(per_seed, committed, args.episodes)
+    reference = None
+    if args.baseline is not None:
+        reference = {s: e["tail_average"] for s, e in collected(args.baseline, args.seeds, args.episodes).items()
+                     if "tail_average" in e}
+        if train_args(args.baseline, args.seeds):
+            raise RuntimeError(f"--baseline {args.baseline} holds a candidate's cells (--train-arg "
+                               f"{train_args(args.baseline, args.seeds)}), not the recipe's")
+    candidate = train_args(args.out, args.seeds)
+    summary = summarize(per_seed, committed, args.episodes, reference)
     args.report.parent.mkdir(parents=True, exist_ok=True)
+    extra = {} if reference is None else {"train_args": candidate, "baseline_run": str(args.baseline),
+                                          "baseline_tail_average": {str(s): v for s, v in reference.items()}}
     args.report.with_suffix(".json").write_text(json.dumps(
-        {"row": ROW, "setting": SETTING, "validation_seed": VALIDATION_SEED, "committed": committed,
+        {"row": ROW, "setting": SETTING, "validation_seed": VALIDATION_SEED, "committed": committed, **extra,
          "per_seed": {str(s): {k: v for k, v in e.items() if k != "keyframe_errors"} for s, e in per_seed.items()},
          "summary": summary}, indent=2))
-    text = markdown(per_seed, committed, summary, args.episodes)
+    text = markdown(per_seed, committed, summary, args.episodes, reference, candidate)
     args.report.with_suffix(".md").write_text(text + "\n")
     print(text)
     return 0

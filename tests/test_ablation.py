@@ -192,6 +192,40 @@ def test_seed_robustness_reading_follows_its_rule():
     assert "partial (2 of 3 seeds paired)" in sr.markdown(partial, committed, summary, 10)
 
 
+def test_seed_robustness_candidate_is_paired_with_the_recipes_tail_average(tmp_path):
+    """--baseline: a candidate's tail averages against the recipe run's, not against its own last checkpoints."""
+    import json
+
+    from benchmarks import seed_robustness as sr
+
+    recipe = {s: _successes({"random_color_frames": 5}) for s in (1000, 1001, 1002)}
+    own_last = {s: _successes({c: 2 for c in CONDITIONS}) for s in recipe}  # would read "helps" against these
+    candidate = {s: _successes({"random_color_frames": 9}) for s in recipe}
+    per_seed = {s: {"baseline": own_last[s], "tail_average": candidate[s]} for s in recipe}
+    summary = sr.summarize(per_seed, {}, 10, reference=recipe)
+    assert summary["totals"] == {"baseline": [45] * 3, "tail_average": [49] * 3}
+    assert summary["paired"]["mean_points"] == pytest.approx(100 * 4 / 60)
+    assert summary["frame_conditions_paired"]["mean_points"] == pytest.approx(100 * 4 / 30)
+    assert summary["reading"] == "helps" and summary["adopted"]
+    assert "frame_conditions_paired" not in sr.summarize(per_seed, {}, 10)  # the first candidate's reading
+    # a seed the baseline run has not evaluated: partial
+    assert sr.summarize(per_seed, {}, 10, reference={1000: recipe[1000]})["reading"] == "partial"
+    text = sr.markdown(per_seed, {}, summary, 10, recipe, ["aug_color_mode=recolor"])
+    assert "| recipe, tail average (baseline) | 1000 |" in text
+    assert "| candidate (aug_color_mode=recolor) tail average | 1000 |" in text
+    assert "Candidate's tail average - the recipe's tail average: +6.7 points" in text
+    # the overrides a run's cells trained with, and a run that mixes them refused
+    for seed, args in ((1000, ["aug_color_mode=recolor"]), (1001, ["aug_color_mode=recolor"])):
+        folder = sr.Cell(sr.SETTING, sr.ROW, seed).folder(tmp_path)
+        folder.mkdir(parents=True)
+        (folder / "cell.json").write_text(json.dumps({"train_args": args}))
+    assert sr.train_args(tmp_path, [1000, 1001, 1002]) == ["aug_color_mode=recolor"]
+    assert sr.train_args(tmp_path / "none", [1000]) == []
+    (sr.Cell(sr.SETTING, sr.ROW, 1001).folder(tmp_path) / "cell.json").write_text(json.dumps({}))
+    with pytest.raises(RuntimeError, match="different --train-arg"):
+        sr.train_args(tmp_path, [1000, 1001])
+
+
 def test_seed_robustness_failure_analysis_names_the_first_failing_keyframe():
     from benchmarks import seed_robustness as sr
 
