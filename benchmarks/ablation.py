@@ -24,6 +24,7 @@ difference would need (80% power, two-sided 5%, from the spread of the per-seed 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import shutil
@@ -37,8 +38,9 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.common import (
-    REPO_ID, ROWS, SUMMARY_EFFECT_POINTS, TRAIN_SEED, VALIDATION_DATA, VALIDATION_DEMOS, VALIDATION_SEED,
-    check_trained_with, evaluate, paired_difference, record_demos, run, train_command, training_recipe,
+    OLD_DEFAULTS, REPO_ID, ROWS, SUMMARY_EFFECT_POINTS, TRAIN_SEED, VALIDATION_DATA, VALIDATION_DEMOS, VALIDATION_SEED,
+    check_trained_with, evaluate, paired_difference, recipe_differences, recipe_fields, record_demos, run,
+    train_command, training_recipe,
 )
 from lerobot_peract3d.schema import CONDITIONS
 
@@ -86,21 +88,38 @@ def train_args(setting: Setting, steps: int) -> list[str]:
     return [f"{k}={v}" for k, v in setting.policy.items()] + [f"scheduler_decay_steps={steps}"]
 
 
+@functools.lru_cache(maxsize=None)
+def cell_recipe(setting: str, row: str, budget: float, overrides: tuple[str, ...] = ()):
+    """The TrainPipelineConfig a cell of this setting and row trains with (`overrides`: --train-arg)."""
+    return training_recipe(ROWS[row][0], SETTINGS[setting].data(),
+                           train_args(SETTINGS[setting], cell_steps(setting, budget)) + list(overrides))
+
+
+def recipe_mismatch(cell_result: dict, budget: float, overrides: list[str]) -> dict:
+    """The policy fields a finished cell trained otherwise than this run's recipe for it, as it trained them ({}:
+    the same). A cell without its recorded recipe (older code) trained the rows' files of its time: today's fields
+    but for the defaults that changed since (common.OLD_DEFAULTS)."""
+    recipe = cell_recipe(cell_result["setting"], cell_result["row"], budget, tuple(overrides))
+    recorded = cell_result.get("recipe", {**recipe_fields(recipe), **OLD_DEFAULTS})
+    return recipe_differences(recorded, recipe)
+
+
 def cell_steps(setting: str, budget: float) -> int:
     """A cell's training steps: the setting's, scaled by --budget."""
     return max(10, round(SETTINGS[setting].steps * budget))
 
 
 def is_finished_as_asked(cell_result: dict, args: argparse.Namespace) -> bool:
-    """A finished cell of this run's budget, with --episodes episodes of every condition asked for."""
+    """A finished cell of this run's budget and training recipe, with --episodes episodes of every condition asked
+    for."""
     return (cell_result["steps"] == cell_steps(cell_result["setting"], args.budget)
-            and cell_result.get("train_args", []) == args.train_arg
-            and all(len(cell_result["successes"].get(c, [])) == args.episodes for c in args.conditions))
+            and all(len(cell_result["successes"].get(c, [])) == args.episodes for c in args.conditions)
+            and not recipe_mismatch(cell_result, args.budget, args.train_arg))
 
 
 def reported_cells(args: argparse.Namespace) -> list[dict]:
     """The finished cells of an earlier report (--reuse), as asked, whose setting is still the one that report ran
-    (a report of another recipe is refused, not mixed in)."""
+    (a report of another setting is refused; its cells of another training recipe are left out, and said)."""
     if args.reuse is None or not args.reuse.is_file():
         return []
     report = json.loads(args.reuse.read_text())
@@ -113,6 +132,11 @@ def reported_cells(args: argparse.Namespace) -> list[dict]:
         if report["validation_seed"] != VALIDATION_SEED:
             raise RuntimeError(f"{args.reuse} holds validation seeds from {report['validation_seed']}, not "
                                f"{VALIDATION_SEED}: pass another --reuse")
+    other = {(c["setting"], c["row"]) for c in cut if c["setting"] in SETTINGS} - {(c["setting"], c["row"])
+                                                                                 for c in cells}
+    for setting, row in sorted(other):
+        print(f"{args.reuse}: its {setting} / {row} cells are not this run's (another recipe, budget or episodes): "
+              "not reused", flush=True)
     return [{**c, "successes": {k: c["successes"][k] for k in args.conditions}} for c in cells]
 
 
@@ -135,7 +159,7 @@ def run_cell(cell: Cell, args: argparse.Namespace, slots: threading.Semaphore) -
     result_json = folder / "cell.json"
     config = ROWS[cell.row][0]
     extra = train_args(setting, steps) + args.train_arg
-    recipe = training_recipe(config, setting.data(), extra)
+    recipe = cell_recipe(cell.setting, cell.row, args.budget, tuple(args.train_arg))
     train_dir = folder / "train"
     last = train_dir / "checkpoints" / f"{steps:06d}"
     start = time.perf_counter()
@@ -162,6 +186,7 @@ def run_cell(cell: Cell, args: argparse.Namespace, slots: threading.Semaphore) -
              str(args.quality_demos), "--json", str(quality_json)], folder / "reconstruction_quality.log",
             threads=1, slots=slots)
     result = {"setting": cell.setting, "row": cell.row, "seed": cell.seed, "steps": steps, "train_args": args.train_arg,
+              "recipe": recipe_fields(recipe),
               "train_seconds": train_seconds, "cell_seconds": time.perf_counter() - start,
               "successes": {c: [bool(s) for s in ok] for c, ok in successes.items()},
               "reconstruction_quality": json.loads(quality_json.read_text())}

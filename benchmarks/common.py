@@ -169,6 +169,9 @@ def drawer_table(results: dict) -> str:
 
 FILLED_AT_TRAINING = ("input_features", "output_features")  # policy fields lerobot-train sets from the dataset
 FILLED_FROM_DATASET = ("cameras", "scene_bounds", "depth_unit", "instructions")  # None in a recipe: the policy reads the dataset's
+# Fields whose default changed: what a training (or a report) saved without the field ran with. The colour
+# transform and cell edge of the code before "recolor" was adopted.
+OLD_DEFAULTS = {"aug_color_mode": "gain_shift", "aug_color_cell_min_m": 0.0, "aug_color_cell_m": 0.1}
 
 
 def training_recipe(config_path: str, data: Path, train_args: list[str]):
@@ -184,21 +187,33 @@ def training_recipe(config_path: str, data: Path, train_args: list[str]):
                              args=[f"--dataset.root={data}"] + [f"--policy.{a}" for a in train_args])
 
 
-def check_trained_with(checkpoint: Path, recipe) -> None:
-    """A reused training must have been run with the row's recipe (every policy field, and the demos), or the row
-    is not what the table says: a run of an older recipe is refused. A field the saved config lacks (code older
-    than the field) counts as its default, which is what loading that checkpoint gives it. Scene bounds, cameras
-    and depth unit left None in the recipe are the dataset's, which the saved config holds."""
+def recipe_fields(recipe) -> dict:
+    """The policy fields a training recipe fixes (JSON values): those the dataset fills are left out."""
     import draccus
 
+    return {k: v for k, v in draccus.encode(recipe.policy).items()
+            if k not in FILLED_AT_TRAINING and not (k in FILLED_FROM_DATASET and v is None)}
+
+
+def recipe_differences(saved: dict, recipe) -> dict:
+    """The fields of `recipe` that a training saved with the policy fields `saved` ran otherwise, as saved. A field
+    `saved` lacks (code older than the field) counts as what that code ran: OLD_DEFAULTS' value, else today's
+    default."""
+    import draccus
+
+    defaults = {**draccus.encode(type(recipe.policy)()), **OLD_DEFAULTS}
+    return {k: saved.get(k, "<missing>") for k, v in recipe_fields(recipe).items()
+            if saved.get(k, defaults.get(k, "<missing>")) != v}
+
+
+def check_trained_with(checkpoint: Path, recipe) -> None:
+    """A reused training must have been run with the row's recipe (every policy field, and the demos), or the row
+    is not what the table says: a run of an older recipe is refused (`recipe_differences`). Scene bounds, cameras
+    and depth unit left None in the recipe are the dataset's, which the saved config holds."""
     model = checkpoint / "pretrained_model"
-    saved = json.loads((model / "config.json").read_text())
-    defaults = draccus.encode(type(recipe.policy)())
-    expected = {k: v for k, v in draccus.encode(recipe.policy).items()
-                if k not in FILLED_AT_TRAINING and not (k in FILLED_FROM_DATASET and v is None)}
-    other = {k: saved.get(k, "<missing>") for k, v in expected.items()
-             if saved.get(k, defaults.get(k, "<missing>")) != v}
+    other = recipe_differences(json.loads((model / "config.json").read_text()), recipe)
     if other:
+        expected = recipe_fields(recipe)
         raise RuntimeError(f"{model / 'config.json'} was trained with {other}, not this run's "
                            f"{ {k: expected[k] for k in other} }: remove its run or pass another --out")
     trained_on = json.loads((model / "train_config.json").read_text())["dataset"]["root"]

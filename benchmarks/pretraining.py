@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.ablation import SETTINGS
+from benchmarks.ablation import SETTINGS, recipe_mismatch
 from benchmarks.common import (
     REPO_ID, ROW_NAMES, TRAIN_SEED, VALIDATION_DATA, VALIDATION_DEMOS, VALIDATION_SEED, evaluate, paired_difference,
     record_demos, run, train_command,
@@ -128,8 +128,13 @@ def baseline_cells(ablation_report: Path, episodes: int) -> list[dict]:
     if report["validation_seed"] != VALIDATION_SEED or report["settings"][SETTING] != json.loads(
             json.dumps(SETTINGS[SETTING].__dict__)):
         raise RuntimeError(f"{ablation_report} ran {SETTING} otherwise than benchmarks.ablation does now")
-    return [{**c, "successes": {k: v[:episodes] for k, v in c["successes"].items()}}
-            for c in report["cells"] if c["setting"] == SETTING and c["row"] in BASELINES]
+    cells = [{**c, "successes": {k: v[:episodes] for k, v in c["successes"].items()}}
+             for c in report["cells"] if c["setting"] == SETTING and c["row"] in BASELINES]
+    for c in cells:
+        if other := recipe_mismatch(c, 1.0, []):
+            raise RuntimeError(f"{ablation_report}'s {SETTING} / {c['row']} cell of seed {c['seed']} trained with "
+                               f"{other}, not today's recipe: its baselines would not be the fine-tunes' recipe")
+    return cells
 
 
 def matrix(cells: list[dict], row: str, seeds: list[int]) -> np.ndarray:

@@ -121,7 +121,8 @@ class PerAct3DConfig(PreTrainedConfig):
             aug_color_cell_m), so parts of any size between change as one (0: every cell aug_color_cell_m).
         aug_color_mode: a cell's transform: "gain_shift" (per-channel gain and shift about its own colour) or
             "recolor" (its mean colour moved to one drawn uniformly from the RGB cube, the colours about the mean
-            scaled by the gain; aug_color_shift unused).
+            scaled by the gain; aug_color_shift unused). recolor with cells of 5-40 cm was chosen on the validation
+            seeds over gain_shift in 10 cm cells (docs/results/seed_robustness_recolor.md).
         aug_color_gain, aug_color_shift: per-channel gain U(1 +- gain) and shift U(+-shift), in [0, 1] colour
             units; the defaults take mid-grey anywhere from black to white.
         aug_finger_m: a closed gripper's finger positions in the proprio move apart or together by
@@ -198,11 +199,11 @@ class PerAct3DConfig(PreTrainedConfig):
     aug_yaw_step_deg: float = 5.0
     aug_max_tries: int = 10
     aug_color_prob: float = 0.5
-    aug_color_cell_m: float = 0.1
+    aug_color_cell_m: float = 0.4
     aug_color_gain: float = 0.5
     aug_color_shift: float = 0.25
-    aug_color_cell_min_m: float = 0.0
-    aug_color_mode: str = "gain_shift"
+    aug_color_cell_min_m: float = 0.05
+    aug_color_mode: str = "recolor"
     aug_finger_m: float = 0.01
 
     optimizer_lr: float = 1e-3

@@ -11,9 +11,11 @@ from lerobot_peract3d.schema import CONDITIONS
 
 
 def cell(setting: str, row: str, seed: int, successes_per_condition: int, episodes: int = 10) -> dict:
+    """A finished cell of the setting's recipe at budget 1, as benchmarks.ablation writes it."""
     ok = [i < successes_per_condition for i in range(episodes)]
     return {"setting": setting, "row": row, "seed": seed, "steps": 2500, "train_seconds": 60.0, "cell_seconds": 90.0,
-            "successes": {c: list(ok) for c in CONDITIONS}, "reconstruction_quality": {"reconstruction": "none"}}
+            "successes": {c: list(ok) for c in CONDITIONS}, "reconstruction_quality": {"reconstruction": "none"},
+            "recipe": common.recipe_fields(ablation.cell_recipe(setting, row, 1.0))}
 
 
 def test_paired_difference_interval_and_seed_count():
@@ -81,7 +83,9 @@ def test_finished_cells_hold_this_budget_and_these_episodes(tmp_path):
         (folder / "cell.json").write_text(json.dumps(result))
 
     write("peract_baseline", cell("paper", "PerAct", 1000, 7))
-    write("full_reconstruction", {**cell("paper", "w/ Full Reconstruction", 1000, 7), "steps": 10})
+    write("full_reconstruction", {**cell("paper", "w/ Full Reconstruction", 1000, 7), "steps": 10,
+                                  "recipe": common.recipe_fields(ablation.cell_recipe("paper", "w/ Full Reconstruction",
+                                                                                      0.004))})
     short = cell("paper", "w/ Masked Reconstruction", 1000, 7, episodes=5)
     write("masked_reconstruction", short)
     args = argparse.Namespace(out=tmp_path, budget=1.0, episodes=10, conditions=list(CONDITIONS), reuse=None,
@@ -94,14 +98,23 @@ def test_finished_cells_hold_this_budget_and_these_episodes(tmp_path):
     assert ablation.reusable_cell(ablation.Cell("paper", "PerAct", 1001), args, []) is None
     args.budget, args.episodes = 0.004, 5
     assert not ablation.is_finished_as_asked(cell("paper", "PerAct", 1000, 7), args)
-    assert ablation.is_finished_as_asked({**short, "steps": 10}, args)
-    # a candidate's cells (--train-arg) and the recipe's never stand in for each other
-    candidate = {**cell("paper", "PerAct", 1000, 7), "train_args": ["aug_color_mode=recolor"]}
+    short_run = common.recipe_fields(ablation.cell_recipe("paper", "w/ Masked Reconstruction", 0.004))
+    assert ablation.is_finished_as_asked({**short, "steps": 10, "recipe": short_run}, args)
+    # a cell counts for the training recipe it ran: a candidate's (--train-arg) and the recipe's never stand in for
+    # each other
     args.budget, args.episodes = 1.0, 10
+    candidate = {**cell("recipe", "PerAct", 1000, 7),
+                 "recipe": common.recipe_fields(ablation.cell_recipe("recipe", "PerAct", 1.0, ("aug_finger_m=0.005",)))}
     assert not ablation.is_finished_as_asked(candidate, args)
-    args.train_arg = ["aug_color_mode=recolor"]
+    args.train_arg = ["aug_finger_m=0.005"]
     assert ablation.is_finished_as_asked(candidate, args)
-    assert not ablation.is_finished_as_asked(cell("paper", "PerAct", 1000, 7), args)
+    assert not ablation.is_finished_as_asked(cell("recipe", "PerAct", 1000, 7), args)
+    # a cell of older code, without its recorded recipe, trained the defaults of its time
+    old = {k: v for k, v in cell("recipe", "PerAct", 1000, 7).items() if k != "recipe"}
+    args.train_arg = []
+    assert not ablation.is_finished_as_asked(old, args)  # today's colour transform is another
+    args.train_arg = [f"{k}={v}" for k, v in common.OLD_DEFAULTS.items()]
+    assert ablation.is_finished_as_asked(old, args)
 
 
 def test_an_earlier_reports_cells_are_reused_only_as_that_report_ran_them(tmp_path):
@@ -125,6 +138,29 @@ def test_an_earlier_reports_cells_are_reused_only_as_that_report_ran_them(tmp_pa
     path.write_text(json.dumps(report))
     with pytest.raises(RuntimeError, match="ran setting 'recipe' as"):
         ablation.reported_cells(args)
+
+
+def test_an_earlier_reports_cells_of_another_recipe_are_left_out_and_said(tmp_path, capsys):
+    """--reuse: a report's cell counts only for the training recipe it recorded; the committed cells of older code
+    record none and ran the defaults of their time (common.OLD_DEFAULTS), so today's recipe trains them again."""
+    import argparse
+    import json
+
+    path = tmp_path / "report.json"
+    same, other = cell("recipe", "PerAct", 1000, 7), cell("recipe", "w/ Full Reconstruction", 1000, 7)
+    other["recipe"] = {**other["recipe"], "aug_color_prob": 0.25}
+    old = {k: v for k, v in cell("recipe", "w/ Masked Reconstruction", 1000, 7).items() if k != "recipe"}
+    report = {"validation_seed": ablation.VALIDATION_SEED, "cells": [same, other, old],
+              "settings": {"recipe": json.loads(json.dumps(ablation.SETTINGS["recipe"].__dict__))}}
+    path.write_text(json.dumps(report))
+    args = argparse.Namespace(out=tmp_path / "out", budget=1.0, episodes=10, conditions=list(CONDITIONS), reuse=path,
+                              train_arg=[])
+    assert [c["row"] for c in ablation.reported_cells(args)] == ["PerAct"]
+    said = capsys.readouterr().out
+    assert "its recipe / w/ Full Reconstruction cells are not this run's" in said
+    assert "its recipe / w/ Masked Reconstruction cells are not this run's" in said
+    assert ablation.recipe_mismatch(other, 1.0, []) == {"aug_color_prob": 0.25}
+    assert set(ablation.recipe_mismatch(old, 1.0, [])) == {"aug_color_mode", "aug_color_cell_min_m", "aug_color_cell_m"}
 
 
 def test_eta_counts_the_cells_left_jobs_at_a_time():

@@ -55,7 +55,8 @@ def test_no_valid_candidate_means_no_augmentation():
     torch.testing.assert_close(new_action, action)
 
 
-COLOR = replace(PERACT, color_prob=1.0, color_cell_m=0.1, color_gain=0.5, color_shift=0.25)
+COLOR = replace(PERACT, color_prob=1.0, color_cell_m=0.1, color_gain=0.5, color_shift=0.25, color_mode="gain_shift",
+                color_cell_min_m=0.0)
 
 
 def test_color_augment_recolours_per_cell_and_leaves_the_range():

@@ -165,6 +165,19 @@ def test_table1_reuses_a_training_only_if_it_ran_with_its_recipe(tmp_path, capsy
     del saved["translation_window_cm"]
     (model / "config.json").write_text(json.dumps(saved))
     check_trained_with(checkpoint, recipe)
+    # a field whose default changed since: a checkpoint without it ran the old default (common.OLD_DEFAULTS)
+    import draccus
+
+    recipe = training_recipe(config_file, data, [])
+    saved = {**json.loads(json.dumps(draccus.encode(recipe.policy))), "type": "peract3d"}
+    for k in ("aug_color_mode", "aug_color_cell_min_m"):
+        del saved[k]
+    saved["aug_color_cell_m"] = 0.1
+    (model / "config.json").write_text(json.dumps(saved))
+    with pytest.raises(RuntimeError, match=r"trained with \{'aug_color_cell_m': 0.1, 'aug_color_cell_min_m': '<missing>', "
+                                           r"'aug_color_mode': '<missing>'\}, not this run's \{'aug_color_cell_m': 0.4, "
+                                           r"'aug_color_cell_min_m': 0.05, 'aug_color_mode': 'recolor'\}"):
+        check_trained_with(checkpoint, recipe)
     with pytest.raises(SystemExit):
         training_recipe(config_file, data, ["no_such_field=1"])
     assert "--policy.no_such_field=1" in capsys.readouterr().err

@@ -182,12 +182,14 @@ def test_libero_config_is_the_masked_recipe_over_its_own_run_and_the_benchmark_r
     """configs/libero_goal.json: the masked row with the cosine decay spanning its run, on the LIBERO dataset that
     benchmarks.libero records (its demos a task named in the folder), checkpoints the rule compares."""
     from benchmarks import libero
+    from benchmarks.common import OLD_DEFAULTS
 
     cfg = parse(REPO / "configs" / "libero_goal.json")
     cfg.validate()
     default = draccus.encode(PerAct3DConfig())
-    changed = {k for k, v in draccus.encode(cfg.policy).items() if v != default[k]}
-    assert changed == {"scheduler_decay_steps"} and cfg.policy.scheduler_decay_steps == cfg.steps
+    changed = {k: v for k, v in draccus.encode(cfg.policy).items() if v != default[k]}
+    # the colour augmentation it was measured with (the drawer recipe's recolouring was chosen in our world only)
+    assert changed == {"scheduler_decay_steps": cfg.steps, **OLD_DEFAULTS}
     assert cfg.steps % cfg.save_freq == 0 and cfg.policy.reconstruction == "masked"
     args = libero.parse_args([])
     assert (args.steps, args.data) == (cfg.steps, Path(cfg.dataset.root)) and args.demos in (10, 25)
