@@ -313,3 +313,22 @@ def test_seed_robustness_checkpoint_spread_within_and_between_seeds():
     assert "1500" not in spread["between_seeds_range"] and spread["between_seeds_range"]["2500"] == 4
     text = sr.markdown(both, {}, sr.summarize(both, {}, 10), 10)
     assert "| 1001 | not run | 44 | 46 | 47 | 47 | - |" in text
+
+
+def test_pretraining_baselines_must_be_the_fine_tunes_recipe(tmp_path):
+    """benchmarks.pretraining pairs its fine-tunes with the ablation's committed 3-demo cells: cells of another
+    training recipe (the committed ones of the old colour augmentation) are refused, not paired."""
+    import json
+
+    from benchmarks import pretraining
+
+    now = [cell("three_demos", r, 1000, 7) for r in pretraining.BASELINES]
+    report = {"validation_seed": ablation.VALIDATION_SEED, "cells": now,
+              "settings": {"three_demos": json.loads(json.dumps(ablation.SETTINGS["three_demos"].__dict__))}}
+    path = tmp_path / "ablation.json"
+    path.write_text(json.dumps(report))
+    assert [c["row"] for c in pretraining.baseline_cells(path, 10)] == list(pretraining.BASELINES)
+    report["cells"] = [{k: v for k, v in c.items() if k != "recipe"} for c in now]  # older code: no recipe recorded
+    path.write_text(json.dumps(report))
+    with pytest.raises(RuntimeError, match=r"three_demos / .* cell of seed 1000 trained with \{'aug_color_cell_m': 0.1"):
+        pretraining.baseline_cells(path, 10)
