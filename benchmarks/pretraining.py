@@ -243,6 +243,7 @@ def main(argv=None) -> int:
     if args.first_placement < VALIDATION_SEED + 2 * VALIDATION_DEMOS:
         ap.error(f"--first-placement must lie past the demo and validation seeds (>= "
                  f"{VALIDATION_SEED + 2 * VALIDATION_DEMOS})")
+    baseline_cells(args.ablation_report, args.episodes)  # baselines of another recipe: refused before any training
     data = record_unlabeled(args)
     setting = SETTINGS[SETTING]
     record_demos(setting.data(), REPO_ID, TRAIN_SEED, setting.demos, "cycle", log=args.out / "record_3.log")
