@@ -13,7 +13,8 @@ finished cell under `--out` and every finished cell of an earlier report (`--reu
 docs/results/ablation.json, refused if its settings differ from today's), so an interrupted grid keeps what it
 finished and several processes can share `--out` on disjoint cells; a progress line per cell gives the time it
 took and an ETA. `--train-arg KEY=VALUE` trains every cell with a policy field overridden (a candidate recipe);
-its cells are reused only by a run with the same overrides.
+a finished cell is reused only by a run whose recipe for it is the one it recorded (cells of older code: the
+defaults of their time).
 
 The report: success per cell and condition; per setting, each row's mean and range over seeds; the paired
 difference of each reconstruction row against PerAct (same training seeds, same episode seeds) with a 95%

@@ -198,7 +198,7 @@ def checkpoint_spread(per_seed: dict) -> dict:
 
 
 def train_args(out: Path, seeds: list[int]) -> list[str]:
-    """The policy overrides this run's cells trained with (benchmarks.ablation --train-arg; [] for the recipe)."""
+    """The policy overrides this run's cells trained with (benchmarks.ablation --train-arg; [] for the defaults)."""
     found = {tuple(json.loads(p.read_text()).get("train_args", [])) for s in seeds
              if (p := Cell(SETTING, ROW, s).folder(out) / "cell.json").is_file()}
     if len(found) > 1:
@@ -341,6 +341,8 @@ def main(argv=None) -> int:
     ap.add_argument("--single-checkpoints", action="store_true",
                     help="evaluate each tail checkpoint alone too (the rule's amendment)")
     args = ap.parse_args(argv)
+    if args.baseline is not None and args.baseline.resolve() == args.out.resolve():
+        ap.error(f"--baseline {args.baseline} is --out: a run paired with itself reads nothing")
     if not args.report_only:
         ready = [s for s in args.seeds if (Cell(SETTING, ROW, s).folder(args.out) / "train" / "checkpoints"
                                             / f"{AVERAGE_STEPS[-1]:06d}").is_dir()]
@@ -358,9 +360,6 @@ def main(argv=None) -> int:
     if args.baseline is not None:
         reference = {s: e["tail_average"] for s, e in collected(args.baseline, args.seeds, args.episodes).items()
                      if "tail_average" in e}
-        if train_args(args.baseline, args.seeds):
-            raise RuntimeError(f"--baseline {args.baseline} holds a candidate's cells (--train-arg "
-                               f"{train_args(args.baseline, args.seeds)}), not the recipe's")
     candidate = train_args(args.out, args.seeds)
     summary = summarize(per_seed, committed, args.episodes, reference)
     args.report.parent.mkdir(parents=True, exist_ok=True)

@@ -134,11 +134,10 @@ def color_augment(points: Tensor, colors: Tensor, bounds, params: AugmentationPa
             c = (colors[rows] + 1) / 2  # (A, N, 3) in [0, 1]
             inside = ((points[rows] >= lo) & (points[rows] < hi)).all(-1)  # (A, N)
             w = (inside if valid is None else inside & valid[rows].bool()).to(dt)
-            at_rows = (cell + torch.arange(rows.numel(), device=dev)[:, None] * cells).flatten()  # rows of (A M, 3)
-            sums = torch.zeros(rows.numel() * cells, 3, dtype=dt, device=dev).index_add_(
-                0, at_rows, (c * w[..., None]).reshape(-1, 3))  # (A M, 3)
-            counts = torch.zeros(rows.numel() * cells, dtype=dt, device=dev).index_add_(0, at_rows, w.reshape(-1))
-            mean = (sums / counts.clamp(min=1)[:, None]).index_select(0, at_rows).reshape(c.shape)  # (A, N, 3)
+            sums = torch.zeros(b * cells, 3, dtype=dt, device=dev).index_add_(
+                0, at, (c * w[..., None]).reshape(-1, 3))  # (B M, 3), as the tables
+            counts = torch.zeros(b * cells, dtype=dt, device=dev).index_add_(0, at, w.reshape(-1))
+            mean = (sums / counts.clamp(min=1)[:, None]).index_select(0, at).reshape(c.shape)  # (A, N, 3)
             t = target.reshape(-1, 3).to(dt).index_select(0, at).reshape(c.shape)
             out[rows] = g.mul_(c - mean).add_(t).clamp_(0, 1).mul_(2).sub_(1)
     return out

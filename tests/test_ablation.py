@@ -228,7 +228,7 @@ def test_seed_robustness_reading_follows_its_rule():
     assert "partial (2 of 3 seeds paired)" in sr.markdown(partial, committed, summary, 10)
 
 
-def test_seed_robustness_candidate_is_paired_with_the_recipes_tail_average(tmp_path):
+def test_seed_robustness_candidate_is_paired_with_the_recipes_tail_average(tmp_path, capsys):
     """--baseline: a candidate's tail averages against the recipe run's, not against its own last checkpoints."""
     import json
 
@@ -260,6 +260,9 @@ def test_seed_robustness_candidate_is_paired_with_the_recipes_tail_average(tmp_p
     (sr.Cell(sr.SETTING, sr.ROW, 1001).folder(tmp_path) / "cell.json").write_text(json.dumps({}))
     with pytest.raises(RuntimeError, match="different --train-arg"):
         sr.train_args(tmp_path, [1000, 1001])
+    with pytest.raises(SystemExit):
+        sr.main(["--out", str(tmp_path), "--baseline", str(tmp_path), "--report-only", "--report", str(tmp_path / "r")])
+    assert "is --out: a run paired with itself" in capsys.readouterr().err
 
 
 def test_seed_robustness_failure_analysis_names_the_first_failing_keyframe():
