@@ -35,10 +35,12 @@ ROTATION_TOLERANCE_DEG = 10.0
 
 
 def step_errors(action: np.ndarray, expert: np.ndarray) -> dict:
-    """One policy action against the expert's keyframe action (both 9-D)."""
+    """One policy action against the expert's keyframe action (both 9-D). The height error is signed (world z,
+    up > 0), so a policy that sends the hand to a training drawer's height shows which way it went."""
     want = Rotation.from_quat(expert[3:7])
     got = nearest_mirror(Rotation.from_quat(action[3:7]), want)
     return {"position_cm": float(np.linalg.norm(action[:3] - expert[:3]) * 100),
+            "height_cm": float((action[2] - expert[2]) * 100),
             "rotation_deg": float(np.degrees((got * want.inv()).magnitude())),
             "gripper_ok": bool((action[7] >= 0.5) == (expert[7] >= 0.5))}
 

@@ -147,6 +147,15 @@ def error_bin(episode: dict) -> str:
     return next(name for limit, name in GRASP_ERROR_BINS if cm < limit)
 
 
+def grasp_heights(failed: list[tuple[int, dict]]) -> list[float] | None:
+    """Signed height errors (cm, up > 0) of the failed episodes' grasp keyframes, sorted; None where the analysis
+    predates the signed error."""
+    steps = [e["steps"][1] for _, e in failed if len(e["steps"]) > 1]
+    if not steps or any("height_cm" not in s for s in steps):
+        return None
+    return sorted(round(s["height_cm"], 1) for s in steps)
+
+
 def failure_analysis(per_seed: dict) -> dict:
     """Per analysis condition, pooled over the seeds: failed episodes, the pre-grasp and grasp errors of failed and
     of successful episodes, how far off the failed grasps were, the failures per target drawer, and whether
@@ -173,6 +182,7 @@ def failure_analysis(per_seed: dict) -> dict:
                                           "succeeded": step_medians(succeeded, k)}
                                    for k, name in enumerate(KEYFRAMES)},
                   "failed_by_grasp_error_cm": dict(Counter(error_bin(e) for _, e in failed)),
+                  "failed_grasp_height_cm": grasp_heights(failed),
                   "failed_per_drawer": {d: f"{failed_drawers.get(d, 0)}/{n}" for d, n in sorted(drawers.items())},
                   "matches_lerobot_eval": f"{sum(agree)}/{len(agree)}" if agree else None}
     return out
@@ -309,8 +319,9 @@ def markdown(per_seed: dict, committed: dict, summary: dict, episodes: int, refe
                   "the policy's keyframes against the expert's from the same start, median errors of the failed and "
                   "of the successful episodes, pooled over the seeds.", "",
                   "| condition | failed | per seed | pre-grasp error, failed / succeeded | grasp error, failed / "
-                  "succeeded | failed grasps by error (cm) | failed per target drawer | successes match lerobot-eval |",
-                  "|---|---|---|---|---|---|---|---|"]
+                  "succeeded | failed grasps by error (cm) | failed grasps' height error (cm, up > 0) | failed per "
+                  "target drawer | successes match lerobot-eval |",
+                  "|---|---|---|---|---|---|---|---|---|"]
 
         def err(m: dict | None) -> str:
             return f"{m['position_cm']:.1f} cm {m['rotation_deg']:.0f} deg" if m else "-"
@@ -320,8 +331,11 @@ def markdown(per_seed: dict, committed: dict, summary: dict, episodes: int, refe
             bins = ", ".join(f"{name}: {a['failed_by_grasp_error_cm'][name]}" for _, name in GRASP_ERROR_BINS
                              if name in a["failed_by_grasp_error_cm"]) or "-"
             drawers = ", ".join(f"{d} {v}" for d, v in a["failed_per_drawer"].items())
+            heights = a.get("failed_grasp_height_cm")
+            heights = ", ".join(f"{h:+.1f}" for h in heights) if heights else "-"
             lines.append(f"| {c} | {a['failed']}/{a['episodes']} | " + " / ".join(map(str, a["failed_per_seed"].values()))
-                         + f" | {errors[0]} | {errors[1]} | {bins} | {drawers} | {a['matches_lerobot_eval'] or '-'} |")
+                         + f" | {errors[0]} | {errors[1]} | {bins} | {heights} | {drawers} | "
+                         f"{a['matches_lerobot_eval'] or '-'} |")
     return "\n".join(lines)
 
 

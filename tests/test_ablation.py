@@ -268,13 +268,13 @@ def test_seed_robustness_candidate_is_paired_with_the_recipes_tail_average(tmp_p
 def test_seed_robustness_failure_analysis_names_the_first_failing_keyframe():
     from benchmarks import seed_robustness as sr
 
-    def episode(success: bool, drawer: str, failure=None, grasp_cm=1.0) -> dict:
-        steps = [{"position_cm": 0.5, "rotation_deg": 2.0, "gripper_ok": True},
-                 {"position_cm": grasp_cm, "rotation_deg": 4.0, "gripper_ok": True}]
+    def episode(success: bool, drawer: str, failure=None, grasp_cm=1.0, height_cm=0.0) -> dict:
+        steps = [{"position_cm": 0.5, "height_cm": 0.1, "rotation_deg": 2.0, "gripper_ok": True},
+                 {"position_cm": grasp_cm, "height_cm": height_cm, "rotation_deg": 4.0, "gripper_ok": True}]
         return {"success": success, "drawer": drawer, "failure": failure, "steps": steps}
 
-    errors = {"small_body": [episode(True, "top"), episode(False, "top", "step 1 (grasp): position", 3.5),
-                             episode(False, "bottom", "step 1 (grasp): position", 24.5)]}
+    errors = {"small_body": [episode(True, "top"), episode(False, "top", "step 1 (grasp): position", 3.5, 3.0),
+                             episode(False, "bottom", "step 1 (grasp): position", 24.5, -6.04)]}
     baseline = {c: [True, False, True] for c in CONDITIONS}  # lerobot-eval saw episode 2 succeed
     fa = sr.failure_analysis({1000: {"baseline": baseline, "keyframe_errors": errors}})
     a = fa["small_body"]
@@ -283,12 +283,17 @@ def test_seed_robustness_failure_analysis_names_the_first_failing_keyframe():
     assert a["median_error"]["grasp"]["failed"]["position_cm"] == pytest.approx(14.0)
     assert a["median_error"]["grasp"]["succeeded"] == {"position_cm": 1.0, "rotation_deg": 4.0}
     assert a["failed_by_grasp_error_cm"] == {"3-10": 1, ">= 10": 1}
+    assert a["failed_grasp_height_cm"] == [-6.0, 3.0]  # signed, the successful episode left out
     assert a["failed_per_drawer"] == {"bottom": "1/1", "top": "1/2"}
     assert a["matches_lerobot_eval"] == "2/3"
     assert set(fa) == {"small_body"}  # conditions without errors are left out
     per_seed = {1000: {"baseline": baseline, "keyframe_errors": errors}}
     text = sr.markdown(per_seed, {}, sr.summarize(per_seed, {}, 3), 3)
-    assert "| small_body | 2/3 | 2 | " in text and "3-10: 1, >= 10: 1" in text
+    assert "| small_body | 2/3 | 2 | " in text and "3-10: 1, >= 10: 1 | -6.0, +3.0 |" in text
+    older = {1000: {"baseline": baseline, "keyframe_errors": {"small_body": [
+        {**e, "steps": [{k: v for k, v in s.items() if k != "height_cm"} for s in e["steps"]]}
+        for e in errors["small_body"]]}}}
+    assert sr.failure_analysis(older)["small_body"]["failed_grasp_height_cm"] is None  # an analysis before the field
 
 
 def test_seed_robustness_checkpoint_spread_within_and_between_seeds():

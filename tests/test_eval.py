@@ -236,8 +236,10 @@ def test_keyframe_errors_name_the_first_failing_step():
     assert abs(e["position_cm"] - 1.0) < 1e-6 and e["rotation_deg"] < 1e-4 and e["gripper_ok"]
     off = expert.copy()
     off[1] += 0.05
+    off[2] -= 0.03
     off[7] = 0.0
     steps = [e, step_errors(off, expert)]
+    assert abs(steps[1]["height_cm"] + 3.0) < 1e-6 and abs(e["height_cm"]) < 1e-9  # signed: below the expert's
     assert first_failure(steps, ["pregrasp", "grasp"]) == "step 1 (grasp): position+gripper"
     assert first_failure(steps[:1], ["pregrasp"]) is None
 
