@@ -18,12 +18,6 @@ Finger augmentation (`finger_augment`, not PerAct's): a closed gripper's finger 
 by a common U(-finger_m, finger_m) per sample. Where a closed gripper's fingers stop is the held bar's size, and
 the demos hold one bar: without this the policy reads "the fingers at 9.4 mm" as "grasped", and on a thicker
 bar (the square handles stop them at 15 mm) it grasps again instead of pulling.
-
-Height scaling (`height_scale_augment`, not PerAct's): with probability `height_scale_prob` a sample's heights above
-the workspace floor (the bounds' lowest z) and its action's height are scaled by one factor, log-uniform in
-[1 / height_scale, height_scale]. The demos show one cabinet, so each drawer's handle sits at one height above the
-table, and a policy can find "the bottom drawer" by that height; stretching the scene vertically puts each handle
-at heights the others take, so only their order tells them apart.
 """
 
 from __future__ import annotations
@@ -55,38 +49,12 @@ class AugmentationParams:
     finger_m: float
     color_mode: str
     color_cell_min_m: float
-    height_scale: float
-    height_scale_prob: float
 
     @classmethod
     def from_policy_config(cls, config) -> "AugmentationParams":
         return cls(config.aug_translation_m, config.aug_yaw_deg, config.aug_yaw_step_deg, config.aug_max_tries,
                    config.aug_color_prob, config.aug_color_cell_m, config.aug_color_gain, config.aug_color_shift,
-                   config.aug_finger_m, config.aug_color_mode, config.aug_color_cell_min_m,
-                   config.aug_height_scale, config.aug_height_scale_prob)
-
-
-def height_scale_augment(points: Tensor, action: Tensor | None, bounds, params: AugmentationParams,
-                         generator: torch.Generator | None = None) -> tuple[Tensor, Tensor | None]:
-    """points (B, N, 3), action (B, 9) or None -> copies with z' = floor + s (z - floor) per sample. A sample whose
-    new action height would leave the grid keeps s = 1. The hand's orientation is kept: a vertical stretch leaves a
-    horizontal bar horizontal and a yaw a yaw."""
-    b, dev = points.shape[0], points.device
-    log_range = math.log(params.height_scale)
-    s = torch.exp((torch.rand(b, generator=generator, device=dev, dtype=points.dtype) * 2 - 1) * log_range)  # (B,)
-    apply = torch.rand(b, generator=generator, device=dev) < params.height_scale_prob  # (B,)
-    floor, top = float(bounds[2]), float(bounds[5])
-    new_action = None
-    if action is not None:
-        z = action[:, ACTION_SLICES["position"].start + 2]
-        new_z = floor + s * (z - floor)
-        apply &= (new_z >= floor) & (new_z < top - 1e-6)
-        new_action = action.clone()
-        new_action[:, ACTION_SLICES["position"].start + 2] = torch.where(apply, new_z, z)
-    s = torch.where(apply, s, torch.ones_like(s))
-    new_points = points.clone()
-    new_points[..., 2] = (points[..., 2] - floor).mul_(s[:, None]).add_(floor)  # (B, N)
-    return new_points, new_action
+                   config.aug_finger_m, config.aug_color_mode, config.aug_color_cell_min_m)
 
 
 def se3_augment(points: Tensor, action: Tensor, bounds, params: AugmentationParams,

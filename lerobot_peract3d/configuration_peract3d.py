@@ -34,8 +34,7 @@ _RANGES = {"inference_patches": (1, float("inf"), "[)"), "local_readout_dim": (1
            "aug_color_cell_min_m": (0.0, float("inf"), "[)"),
            "aug_color_gain": (0.0, float("inf"), "[)"), "aug_color_shift": (0.0, float("inf"), "[)"),
            "aug_finger_m": (0.0, schema.FINGER_TRAVEL_M, "[]"), "occupancy_class_weight": (0.0, 1.0, "()"),
-           "patch_occupancy_class_weight": (0.0, 1.0, "()"), "aug_height_scale": (1.0, float("inf"), "[)"),
-           "aug_height_scale_prob": (0.0, 1.0, "[]")}
+           "patch_occupancy_class_weight": (0.0, 1.0, "()")}
 
 
 @OptimizerConfig.register_subclass("adamw_fused")
@@ -129,10 +128,6 @@ class PerAct3DConfig(PreTrainedConfig):
         aug_finger_m: a closed gripper's finger positions in the proprio move apart or together by
             U(+-aug_finger_m) metres per sample (0: off, PerAct's recipe); needs `augment`. Where closed fingers
             stop is the held bar's size, which the demos show for one bar only (0.01: docs/results/finger_width.md).
-        aug_height_scale: > 1: a sample's heights above the workspace floor (scene_bounds' lowest z), its action's
-            included, are scaled by one factor, log-uniform in [1 / aug_height_scale, aug_height_scale] (1: off,
-            PerAct's recipe); needs `augment`. Without it each drawer's handle has one height in the demos.
-        aug_height_scale_prob: probability a training sample is height-scaled, when aug_height_scale > 1.
         optimizer_lr, optimizer_weight_decay, optimizer_betas: AdamW (PerAct: LAMB, lr 5e-4, weight decay 1e-6).
         scheduler_warmup_steps, scheduler_decay_steps, scheduler_decay_lr: linear warm-up, then cosine decay
             (LeRobot's cosine_decay_with_warmup, which scales both down when training is shorter; warm-up 0 =
@@ -210,8 +205,6 @@ class PerAct3DConfig(PreTrainedConfig):
     aug_color_cell_min_m: float = 0.05
     aug_color_mode: str = "recolor"
     aug_finger_m: float = 0.01
-    aug_height_scale: float = 1.0
-    aug_height_scale_prob: float = 0.5
 
     optimizer_lr: float = 1e-3
     optimizer_weight_decay: float = 1e-6

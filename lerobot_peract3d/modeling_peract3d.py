@@ -22,8 +22,7 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 
 from lerobot_peract3d import schema
 from lerobot_peract3d.action_codec import ActionCodec
-from lerobot_peract3d.augmentation import (AugmentationParams, color_augment, finger_augment, height_scale_augment,
-                                           se3_augment)
+from lerobot_peract3d.augmentation import AugmentationParams, color_augment, finger_augment, se3_augment
 from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
 from lerobot_peract3d.dataset_contract import resolve_config
 from lerobot_peract3d.decoding import decode_actions, full_translation_log_probs, view_shifts
@@ -233,11 +232,9 @@ class PerAct3DPolicy(PreTrainedPolicy):
         return action
 
     def _augment(self, points: Tensor, colors: Tensor, valid: Tensor, proprio: Tensor, action: Tensor | None):
-        """Height scaling if asked, PerAct's SE(3) augmentation of the scene and its action together, then colour and
-        finger augmentation. Without an action (pretraining) the scene turns about the workspace's centre."""
+        """PerAct's SE(3) augmentation of the scene and its action together, then colour and finger augmentation.
+        Without an action (pretraining) the scene turns about the workspace's centre."""
         cfg = self.config
-        if cfg.aug_height_scale > 1:  # before SE(3): the stretch is about the level table's floor
-            points, action = height_scale_augment(points, action, cfg.scene_bounds, self.aug_params)
         if action is None:
             centre = torch.tensor(cfg.scene_bounds, dtype=points.dtype, device=points.device).view(2, 3).mean(0)
             pivot = torch.cat([centre, centre.new_tensor([0.0, 0.0, 0.0, 1.0, 1.0, 0.0])]).expand(points.shape[0], -1)

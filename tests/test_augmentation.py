@@ -8,8 +8,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from lerobot_peract3d import schema
-from lerobot_peract3d.augmentation import (AugmentationParams, color_augment, finger_augment, height_scale_augment,
-                                           se3_augment)
+from lerobot_peract3d.augmentation import AugmentationParams, color_augment, finger_augment, se3_augment
 from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
 from lerobot_peract3d.schema import FINGER_SCALE
 
@@ -195,54 +194,3 @@ def test_finger_augment_moves_closed_fingers_only_within_range_and_travel():
     assert (out[:, 1] >= 0).all() and (out[:, 2] <= 0).all() and (out[:, 1] <= 0.04).all()
     a = finger_augment(proprio, params, generator=torch.Generator().manual_seed(3))
     torch.testing.assert_close(a, finger_augment(proprio, params, generator=torch.Generator().manual_seed(3)))
-
-
-def test_height_scale_stretches_heights_above_the_floor_with_the_action():
-    g = torch.Generator().manual_seed(0)
-    params = replace(PERACT, height_scale=1.35, height_scale_prob=1.0)
-    b, floor = 256, schema.WORKSPACE_BOUNDS[2]
-    action = torch.zeros(b, schema.ACTION_DIM)
-    action[:, :3] = torch.tensor([0.1, 0.0, 0.95])
-    action[:, 3:7] = torch.from_numpy(Rotation.random(b, random_state=0).as_quat()).float()
-    points = torch.rand(b, 50, 3, generator=g) * 0.6 + torch.tensor([-0.2, -0.3, 0.78])
-    new_points, new_action = height_scale_augment(points, action, schema.WORKSPACE_BOUNDS, params, generator=g)
-    s = (new_action[:, 2] - floor) / (action[:, 2] - floor)  # (B,) one factor per sample
-    assert (s >= 1 / 1.35 - 1e-5).all() and (s <= 1.35 + 1e-5).all() and s.min() < 0.8 and s.max() > 1.25
-    torch.testing.assert_close(new_points[..., 2], floor + s[:, None] * (points[..., 2] - floor), atol=1e-5, rtol=0)
-    torch.testing.assert_close(new_points[..., :2], points[..., :2])  # x, y untouched
-    keep = [0, 1, 3, 4, 5, 6, 7, 8]
-    torch.testing.assert_close(new_action[:, keep], action[:, keep])  # x, y, orientation, gripper untouched
-    # probability 0.5: about half the samples are left as they are
-    half, _ = height_scale_augment(points, action, schema.WORKSPACE_BOUNDS, replace(params, height_scale_prob=0.5),
-                                   generator=torch.Generator().manual_seed(1))
-    same = (half == points).all(-1).all(-1)
-    assert 0.35 < same.float().mean() < 0.65
-    # without an action (pretraining) the points alone are stretched
-    only, none = height_scale_augment(points, None, schema.WORKSPACE_BOUNDS, params,
-                                      generator=torch.Generator().manual_seed(2))
-    assert none is None and not torch.equal(only, points)
-    again, _ = height_scale_augment(points, None, schema.WORKSPACE_BOUNDS, params,
-                                    generator=torch.Generator().manual_seed(2))
-    torch.testing.assert_close(only, again)  # seeded -> deterministic
-
-
-def test_height_scale_keeps_a_sample_whose_target_would_leave_the_grid():
-    params = replace(PERACT, height_scale=1.35, height_scale_prob=1.0)
-    action = torch.zeros(64, schema.ACTION_DIM)
-    action[:, 3:7] = torch.tensor([0.0, 0.0, 0.0, 1.0])
-    action[:, 2] = schema.WORKSPACE_BOUNDS[5] - 0.01  # near the top: every stretch above 1 leaves the grid
-    points = torch.rand(64, 10, 3)
-    new_points, new_action = height_scale_augment(points, action, schema.WORKSPACE_BOUNDS, params,
-                                                  generator=torch.Generator().manual_seed(0))
-    moved = new_action[:, 2] != action[:, 2]
-    assert moved.any() and (new_action[moved, 2] < action[moved, 2]).all()  # only the shrinks are kept
-    torch.testing.assert_close(new_points[~moved], points[~moved])
-    assert (new_action[:, 2] < schema.WORKSPACE_BOUNDS[5]).all()
-
-
-def test_height_scale_fields_are_checked_and_off_by_default():
-    assert PerAct3DConfig(device="cpu").aug_height_scale == 1.0  # PerAct's recipe: no stretch, no draw
-    with pytest.raises(ValueError, match="aug_height_scale must be in"):
-        PerAct3DConfig(device="cpu", aug_height_scale=0.8)
-    with pytest.raises(ValueError, match="aug_height_scale_prob"):
-        PerAct3DConfig(device="cpu", aug_height_scale=1.3, aug_height_scale_prob=1.5)
