@@ -2,6 +2,8 @@
 
 import json
 import os
+import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -198,23 +200,35 @@ def test_two_process_training_on_cpu(recorded_dataset, tmp_path):
     """
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
     out = tmp_path / "ddp"
-    with socket.socket() as sock:  # a free rendezvous port, not the default 29500 another run may hold
-        sock.bind(("127.0.0.1", 0))
-        port = sock.getsockname()[1]
-    cmd = [str(BIN / "accelerate"), "launch", "--multi_gpu", "--num_processes", "2", "--num_machines", "1",
-           "--main_process_port", str(port),
-           "--mixed_precision", "no", "--dynamo_backend", "no", "-m", "lerobot.scripts.lerobot_train",
-           "--policy.type=peract3d", *TINY_CLI, f"--dataset.repo_id={RECORDED_REPO}",
-           f"--dataset.root={recorded_dataset}", "--dataset.depth_output_unit=m", "--policy.device=cpu",
-           "--policy.push_to_hub=false", "--wandb.enable=false", "--steps=3", "--batch_size=2", "--num_workers=0",
-           "--log_freq=1", "--save_freq=3", f"--output_dir={out}"]
-    try:  # ~30 s normally; on a hang, fail with what the ranks printed
-        r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
-    except subprocess.TimeoutExpired as e:
-        printed = "".join(x.decode() if isinstance(x, bytes) else (x or "") for x in (e.stdout, e.stderr))
-        pytest.fail(f"two-rank training did not finish in 300 s; its output ends:\n{printed[-4000:]}")
-    log = r.stdout + r.stderr
-    assert r.returncode == 0, log[-4000:]
+
+    def launch() -> subprocess.Popen:
+        with socket.socket() as sock:  # a free rendezvous port, not the default 29500 another run may hold
+            sock.bind(("127.0.0.1", 0))
+            port = sock.getsockname()[1]
+        cmd = [str(BIN / "accelerate"), "launch", "--multi_gpu", "--num_processes", "2", "--num_machines", "1",
+               "--main_process_port", str(port),
+               "--mixed_precision", "no", "--dynamo_backend", "no", "-m", "lerobot.scripts.lerobot_train",
+               "--policy.type=peract3d", *TINY_CLI, f"--dataset.repo_id={RECORDED_REPO}",
+               f"--dataset.root={recorded_dataset}", "--dataset.depth_output_unit=m", "--policy.device=cpu",
+               "--policy.push_to_hub=false", "--wandb.enable=false", "--steps=3", "--batch_size=2",
+               "--num_workers=0", "--log_freq=1", "--save_freq=3", f"--output_dir={out}"]
+        return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                start_new_session=True)
+
+    # ~30 s alone. Beside the rest of the suite on 2 cores the ranks have once finished training and then not exited
+    # (after LeRobot's "End of training"): one more launch, then fail with what they printed.
+    for attempt in (1, 2):
+        proc = launch()
+        try:
+            log, _ = proc.communicate(timeout=240)
+            break
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)  # the launcher and both ranks
+            printed, _ = proc.communicate()
+            if attempt == 2:
+                pytest.fail(f"two-rank training did not finish in 240 s, twice; its output ends:\n{printed[-4000:]}")
+            shutil.rmtree(out, ignore_errors=True)
+    assert proc.returncode == 0, log[-4000:]
     assert "Effective batch size: 2 x 2 = 4" in log
     assert (out / "checkpoints" / "000003" / "pretrained_model" / "model.safetensors").is_file()
 
