@@ -89,11 +89,15 @@ def train_args(setting: Setting, steps: int) -> list[str]:
     return [f"{k}={v}" for k, v in setting.policy.items()] + [f"scheduler_decay_steps={steps}"]
 
 
+def cell_policy_args(setting: str, budget: float, overrides: tuple[str, ...] = ()) -> list[str]:
+    """The policy overrides ("KEY=VALUE") a cell of this setting trains with: the setting's, then --train-arg."""
+    return train_args(SETTINGS[setting], cell_steps(setting, budget)) + list(overrides)
+
+
 @functools.lru_cache(maxsize=None)
 def cell_recipe(setting: str, row: str, budget: float, overrides: tuple[str, ...] = ()):
     """The TrainPipelineConfig a cell of this setting and row trains with (`overrides`: --train-arg)."""
-    return training_recipe(ROWS[row][0], SETTINGS[setting].data(),
-                           train_args(SETTINGS[setting], cell_steps(setting, budget)) + list(overrides))
+    return training_recipe(ROWS[row][0], SETTINGS[setting].data(), cell_policy_args(setting, budget, overrides))
 
 
 def recipe_mismatch(cell_result: dict, budget: float, overrides: list[str]) -> dict:
@@ -159,7 +163,7 @@ def run_cell(cell: Cell, args: argparse.Namespace, slots: threading.Semaphore) -
     folder = cell.folder(args.out)
     result_json = folder / "cell.json"
     config = ROWS[cell.row][0]
-    extra = train_args(setting, steps) + args.train_arg
+    policy_args = cell_policy_args(cell.setting, args.budget, tuple(args.train_arg))
     recipe = cell_recipe(cell.setting, cell.row, args.budget, tuple(args.train_arg))
     train_dir = folder / "train"
     last = train_dir / "checkpoints" / f"{steps:06d}"
@@ -170,7 +174,7 @@ def run_cell(cell: Cell, args: argparse.Namespace, slots: threading.Semaphore) -
             print(f"{train_dir}: unfinished training, started again", flush=True)
             shutil.rmtree(train_dir)
         run(train_command(config, setting.data(), train_dir, steps, save_freq=args.save_freq, seed=cell.seed,
-                          policy_args=extra),
+                          policy_args=policy_args),
             train_dir.with_suffix(".log"), threads=1, slots=slots)
         train_seconds = time.perf_counter() - start
     check_trained_with(last, recipe)
