@@ -82,6 +82,27 @@ def test_every_expert_succeeds_on_two_fresh_placements(task, libero_world):
 
 
 @pytest.mark.slow
+def test_pushing_the_plates_keyframes_replay_with_their_press(libero_world):
+    """Push the plate succeeds only while the closed fingers press into the plate: its keyframes are the poses as
+    sent, which carry the press, so replaying them alone (what a policy that predicted them would do) pushes it
+    home. Their reached poses lie above those, where the fingers rode over the rim."""
+    from benchmarks.libero_experts import replay_keyframes
+    from lerobot_peract3d.sim.demo import record_demo
+    from lerobot_peract3d.sim.libero.experts import EXPERTS
+    from lerobot_peract3d.sim.libero.world import LiberoEpisode
+
+    name = "push_the_plate_to_the_front_of_the_stove"
+    for seed in (7, 8):
+        demo = record_demo(libero_world, LiberoEpisode(task=task_names().index(name), seed=seed), EXPERTS[name])
+        assert demo.success
+        pressing = [t for t in demo.keyframes if np.isfinite(demo.press_pose[t]).all()]
+        assert len(pressing) == 2  # into the plate, and the drag
+        assert np.all(demo.keyframe_actions()[-2:, 2] < demo.states[pressing, 2] - 0.005)
+        ok, steps = replay_keyframes(libero_world, demo)
+        assert ok and steps <= libero_world.max_control_steps, f"seed {seed}: replay failed ({steps} steps)"
+
+
+@pytest.mark.slow
 def test_expert_keyframes_replayed_through_the_eval_env_from_a_fixed_initial_state_succeed(libero_world):
     """The eval env's protocol (LIBERO's fixed initial state, 10 settling steps, its success, the 300-step limit)
     and the policy's action space: the expert's own keyframe actions, sent one by one through lerobot-eval's

@@ -1,5 +1,7 @@
 """The cabinet world, its cameras, the expert and the keyframe action space, on the real robosuite."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -152,6 +154,33 @@ def test_expert_opens_and_keyframe_replay_opens(world, condition, drawer, seed):
     for a in codec.action_from_classes(t.voxel, t.rotation, t.gripper, t.collision).numpy():
         gripper_open = execute_keyframe(world, a, gripper_open)
     assert world.drawer_opening(drawer) > SUCCESS_OPENING_M
+
+
+@pytest.mark.slow
+def test_a_pressing_waypoints_keyframes_are_its_pose_as_sent(world):
+    """A press (`Waypoint.press`) changes no motion, only its keyframes' pose: the pull's keyframes (its stop and
+    its gripper change) become the pull target; the others (the grasp's gripper change among them, whose rest runs
+    into the pull's first frames) stay the poses reached."""
+    episode = draw_episode(1, "open_drawer", "bottom")
+
+    def pull_presses(w):
+        return [replace(wp, press=wp.name == "pull") for wp in plan(w)]
+
+    plain = record_demo(world, episode, plan)
+    world.reset_episode(episode)
+    pull = pull_presses(world)[2]
+    pressed = record_demo(world, episode, pull_presses)
+    np.testing.assert_array_equal(pressed.states, plain.states)
+    assert pressed.keyframes == plain.keyframes
+    before, after = plain.keyframe_actions(), pressed.keyframe_actions()
+    closed = [k for k, t in enumerate(plain.keyframes) if plain.gripper_open[t] == 0]
+    pulls = [closed[0] + 1, closed[0] + 2]  # after the grasp's gripper change: the pull's stop, then its opening
+    assert plain.gripper_open[plain.keyframes[pulls[1]]] == 1
+    others = [k for k in range(len(before)) if k not in pulls]
+    np.testing.assert_array_equal(after[others], before[others])
+    np.testing.assert_allclose(after[pulls, :3], np.stack([pull.pos] * 2), atol=1e-6)
+    assert np.linalg.norm(before[pulls[0], :3] - pull.pos) > 1e-3  # the reached pose was elsewhere
+    np.testing.assert_array_equal(after[:, 7:], before[:, 7:])
 
 
 def test_bad_keyframe_actions():

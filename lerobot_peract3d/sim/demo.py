@@ -8,13 +8,15 @@ runs, at a fraction of the cost when PerAct's replay keeps one frame in ten.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from lerobot_peract3d.keyframes import arrived_frames, find_keyframes, next_keyframe_index, peract_time
+from lerobot_peract3d.keyframes import (
+    STOP_VELOCITY, arrived_frames, find_keyframes, next_keyframe_index, peract_time,
+)
 from lerobot_peract3d.schema import ACTION_DIM, STATE_SLICES
 from lerobot_peract3d.sim.cameras import CameraFrame
 from lerobot_peract3d.sim.motion import GRIPPER_OPEN, Waypoint, run_waypoints
@@ -34,6 +36,8 @@ class Demo:
     gripper_open: np.ndarray  # (T,) 1 if the command at t opens the gripper
     contact: np.ndarray  # (T,) robot touching the scene
     sim_states: list[np.ndarray]  # (T) the simulator's state at each frame, for rendering it later
+    press_pose: np.ndarray | None = None  # (T, 7) position + xyzw quaternion of the pressing waypoint each frame
+    # runs (`Waypoint.press`), NaN where the waypoint does not press
     keyframes: list[int] = field(default_factory=list)
 
     @property
@@ -41,13 +45,16 @@ class Demo:
         return len(self.states)
 
     def keyframe_action(self, k: int) -> np.ndarray:
-        """9-D action of keyframe index k (into self.keyframes): its grip pose, gripper, ignore-collision."""
+        """9-D action of keyframe index k (into self.keyframes): its grip pose (the pose as sent where the
+        waypoint presses, else as reached), gripper, ignore-collision."""
         kf = self.keyframes
         t = kf[k]
         start = kf[k - 1] + 1 if k > 0 else 0
         ignore_collision = float(self.contact[start: t + 1].any())
         pos = self.states[t, STATE_SLICES["eef_pos"]]
         quat = self.states[t, STATE_SLICES["eef_quat"]]
+        if self.press_pose is not None and np.isfinite(self.press_pose[t]).all():
+            pos, quat = self.press_pose[t, :3], self.press_pose[t, 3:]
         action = np.concatenate([pos, quat, [self.gripper_open[t], ignore_collision]]).astype(np.float32)
         assert action.shape == (ACTION_DIM,)
         return action
@@ -70,8 +77,15 @@ class Demo:
 def record_demo(world: World, episode, expert: Expert) -> Demo:
     """Reset to `episode`, run the expert, and keep every control step (cameras: `render_demo_frames`)."""
     world.reset_episode(episode)
-    states, commands, joint_vel, grip, contact, sim_states = [], [], [], [], [], []
+    states, commands, joint_vel, grip, contact, sim_states, press_pose = [], [], [], [], [], [], []
     last_open = [1.0]
+    no_press = np.full(7, np.nan)
+    current = [no_press, False]  # the press pose of the waypoint being run; whether the arm has moved in it
+
+    def tracked(waypoints: Iterable[Waypoint]) -> Iterator[Waypoint]:
+        for wp in waypoints:
+            current[:] = [np.concatenate([wp.pos, wp.rot.as_quat()]) if wp.press else no_press, False]
+            yield wp
 
     def on_step(command: np.ndarray) -> None:
         states.append(state_vector(world, last_open[0], 0))
@@ -82,11 +96,15 @@ def record_demo(world: World, episode, expert: Expert) -> Demo:
         last_open[0] = is_open
         contact.append(world.robot_in_contact())
         sim_states.append(world.sim_state())
+        # a waypoint's frames before the arm moves belong to the rest before it, where a gripper change's
+        # keyframe ends (keyframes.find_keyframes), so they press as that rest's waypoint did
+        current[1] = current[1] or bool(np.any(np.abs(joint_vel[-1]) >= STOP_VELOCITY))
+        press_pose.append(current[0] if current[1] else press_pose[-1] if press_pose else no_press)
 
-    success = run_waypoints(world, expert(world), on_step)
+    success = run_waypoints(world, tracked(expert(world)), on_step)
     demo = Demo(episode=episode, instruction=world.instruction, success=success, states=np.stack(states),
                 commands=np.stack(commands), joint_vel=np.stack(joint_vel), gripper_open=np.asarray(grip),
-                contact=np.asarray(contact), sim_states=sim_states)
+                contact=np.asarray(contact), sim_states=sim_states, press_pose=np.stack(press_pose))
     demo.keyframes = find_keyframes(demo.joint_vel, demo.gripper_open, demo.states[:, :3], demo.states[:, 3:7])
     # PerAct's time input: 1 - 2 k / K with k the keyframes reached so far (the same count the eval env uses)
     reached = np.searchsorted(np.asarray(demo.keyframes), np.arange(demo.num_frames), side="right")

@@ -35,6 +35,8 @@ class Waypoint:
     rot: Rotation
     gripper: float  # OSC gripper command held while moving; GRIPPER_OPEN or GRIPPER_CLOSE
     then_gripper: float | None = None  # actuate the gripper to this once at the pose
+    press: bool = False  # the pose lies inside what the arm pushes against: its keyframe is this pose as sent,
+    # since the pose the arm stops at does not carry the force (`Demo.keyframe_action`)
 
 
 def osc_command(world, target_pos: np.ndarray, target_rot: Rotation, gripper: float) -> np.ndarray:
