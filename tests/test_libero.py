@@ -95,9 +95,10 @@ def test_pushing_the_plates_keyframes_replay_with_their_press(libero_world):
     for seed in (7, 8):
         demo = record_demo(libero_world, LiberoEpisode(task=task_names().index(name), seed=seed), EXPERTS[name])
         assert demo.success
-        pressing = [t for t in demo.keyframes if np.isfinite(demo.press_pose[t]).all()]
-        assert len(pressing) == 2  # into the plate, and the drag
-        assert np.all(demo.keyframe_actions()[-2:, 2] < demo.states[pressing, 2] - 0.005)
+        pressing = [k for k, t in enumerate(demo.keyframes) if np.isfinite(demo.press_pose[t]).all()]
+        assert pressing == [len(demo.keyframes) - 2, len(demo.keyframes) - 1]  # into the plate, and the drag
+        reached = demo.states[[demo.keyframes[k] for k in pressing], 2]
+        assert np.all(demo.keyframe_actions()[pressing, 2] < reached - 0.005)  # sent below where the fingers stop
         ok, steps = replay_keyframes(libero_world, demo)
         assert ok and steps <= libero_world.max_control_steps, f"seed {seed}: replay failed ({steps} steps)"
 

@@ -307,10 +307,11 @@ def push_the_plate_to_the_front_of_the_stove(world) -> Iterator[Waypoint]:
     The plate is a dish, a flat centre and a thin rim sloping up at 22 deg to 1.6 cm, and weighs 11 g. Fingers
     pushing the slope from inside ride up it unless they press down, so the drag's target lies PLATE_PRESS_M
     below where they touch: both waypoints press, so their keyframes are the poses as sent, which carry that force
-    (the poses the arm stops at do not, and replayed they ride over the rim). Pushing the rim from outside puts the 20 cm wide hand into the drawer handles behind the plate or the
-    bowl beside it, and fingertips high enough to clear them ride over the rim; pinching the rim does not hold
-    (the slope is too shallow for a level squeeze); a detour around the cheese is out of the arm's reach at
-    table height. The hand's long axis lies along the drag, clear of the bowl."""
+    (the poses the arm stops at do not, and replayed they ride over the rim). Pushing the rim from outside puts
+    the 20 cm wide hand into the drawer handles behind the plate or the bowl beside it, and fingertips high enough
+    to clear them ride over the rim; pinching the rim does not hold (the slope is too shallow for a level
+    squeeze); a detour around the cheese is out of the arm's reach at table height. The hand's long axis lies
+    along the drag, clear of the bowl."""
     plate = world.body_pos(PLATE)
     site = world.site_pos(STOVE_FRONT_SITE)
     target = site[:2] + PLATE_TARGET_OFFSET_M
