@@ -36,8 +36,8 @@ class Demo:
     gripper_open: np.ndarray  # (T,) 1 if the command at t opens the gripper
     contact: np.ndarray  # (T,) robot touching the scene
     sim_states: list[np.ndarray]  # (T) the simulator's state at each frame, for rendering it later
-    press_pose: np.ndarray | None = None  # (T, 7) position + xyzw quaternion of the pressing waypoint each frame
-    # runs (`Waypoint.press`), NaN where the waypoint does not press
+    press_pose: np.ndarray  # (T, 7) position + xyzw quaternion of the pressing waypoint each frame runs
+    # (`Waypoint.press`), NaN where the waypoint does not press
     keyframes: list[int] = field(default_factory=list)
 
     @property
@@ -53,7 +53,7 @@ class Demo:
         ignore_collision = float(self.contact[start: t + 1].any())
         pos = self.states[t, STATE_SLICES["eef_pos"]]
         quat = self.states[t, STATE_SLICES["eef_quat"]]
-        if self.press_pose is not None and np.isfinite(self.press_pose[t]).all():
+        if np.isfinite(self.press_pose[t]).all():
             pos, quat = self.press_pose[t, :3], self.press_pose[t, 3:]
         action = np.concatenate([pos, quat, [self.gripper_open[t], ignore_collision]]).astype(np.float32)
         assert action.shape == (ACTION_DIM,)
