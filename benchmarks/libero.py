@@ -16,7 +16,8 @@ initial states, and set the published figures beside them.
    measure designs are chosen on), into another folder and report;
 4. writes the report (`--report` .json / .md / .png): success per task and row with Wilson 95% intervals, each
    seed and their mean, the control steps used, successes after the limit (failures in the headline figure),
-   training and evaluation time, and the published LIBERO-Goal figures beside them.
+   training and evaluation time, and the published LIBERO-Goal figures beside them; with `--baseline`, each cell
+   paired with the same row, seed and step of an earlier report (another recording of the demos, say).
 Every step is a real CLI run; a finished one is reused (a training must hold the run's recipe and data).
 """
 
@@ -73,6 +74,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--report", type=Path, default=None,
                     help="path stem of the report (default docs/results/libero_goal, _validation with --validate)")
     ap.add_argument("--report-only", action="store_true", help="rewrite the report from what finished; run nothing")
+    ap.add_argument("--baseline", type=Path, default=None,
+                    help="a committed report's .json: pair each cell with its cell of the same row, seed and step")
     args = ap.parse_args(argv)
     recipe = json.loads(Path(CONFIG).read_text())
     args.steps = args.steps or recipe["steps"]
@@ -207,7 +210,10 @@ def summarize(cells: list[dict], args: argparse.Namespace) -> dict:
             total = sum(t["successes"] for t in entry["tasks"].values())
             n = sum(t["episodes"] for t in entry["tasks"].values())
             entry["wilson95"] = list(wilson(total, n))
-    return {"rows": out, "paired": paired(cells)}
+    summary = {"rows": out, "paired": paired(cells)}
+    if args.baseline is not None:
+        summary["against_baseline"] = against_baseline(cells, args.baseline)
+    return summary
 
 
 def paired(cells: list[dict]) -> dict:
@@ -222,10 +228,7 @@ def paired(cells: list[dict]) -> dict:
     step = steps[-1]
 
     def matrix(row: str, tasks: list[str], of_seeds=seeds) -> np.ndarray:  # (seeds, episodes) 0/1, a fixed order
-        def key(e):
-            return (e["task_name"], e["init_state"] if e.get("init_state") is not None else e["seed"])
-        return np.array([[float(e["success"]) for t in tasks
-                          for e in sorted(by[(row, s)]["steps"][step]["per_task"][t], key=key)] for s in of_seeds])
+        return np.array([successes(by[(row, s)]["steps"][step]["per_task"], tasks)[1] for s in of_seeds])
 
     tasks = sorted(by[("masked", seeds[0])]["steps"][step]["per_task"])
     rng = np.random.default_rng(0)
@@ -234,6 +237,47 @@ def paired(cells: list[dict]) -> dict:
     if len(seeds) > 1:
         out["per_seed"] = {str(s): paired_difference(matrix("masked", tasks, [s]), matrix("PerAct", tasks, [s]), rng)
                            for s in seeds}
+    return out
+
+
+def episode_key(e: dict) -> tuple:
+    """What pairs two episodes: the task and its initial state (or placement seed, on validation)."""
+    return (e["task_name"], e["init_state"] if e.get("init_state") is not None else e["seed"])
+
+
+def successes(per_task: dict[str, list[dict]], tasks: list[str]) -> tuple[list[tuple], list[float]]:
+    """One evaluation's episodes of `tasks` in a fixed order: their keys and 0/1 successes."""
+    episodes = [e for t in tasks for e in sorted(per_task[t], key=episode_key)]
+    return [episode_key(e) for e in episodes], [float(e["success"]) for e in episodes]
+
+
+def against_baseline(cells: list[dict], baseline: Path) -> list[dict]:
+    """Each cell of this run minus the cell of the same row, seed and step in a committed report (`--baseline`),
+    episodes paired by task and initial state: per task and over all tasks (points, 95% bootstrap interval).
+    Cells the baseline lacks are skipped; the same cell evaluated on other episodes is an error."""
+    old = {(c["row"], c["seed"]): c for c in json.loads(baseline.read_text())["cells"]}
+    rng = np.random.default_rng(0)
+    out = []
+    for c in cells:
+        for step, res in c["steps"].items():
+            base = old.get((c["row"], c["seed"]), {}).get("steps", {}).get(str(step))
+            if base is None:
+                continue
+            tasks = sorted(res["per_task"])
+            if sorted(base["per_task"]) != tasks:
+                raise ValueError(f"{baseline}: {c['row']} seed {c['seed']} step {step} has tasks "
+                                 f"{sorted(base['per_task'])}, this run {tasks}")
+            new_keys, _ = successes(res["per_task"], tasks)
+            old_keys, _ = successes(base["per_task"], tasks)
+            if new_keys != old_keys:
+                raise ValueError(f"{baseline}: {c['row']} seed {c['seed']} step {step} was evaluated on other "
+                                 "episodes than this run (tasks and initial states differ): nothing to pair")
+
+            def diff(of_tasks: list[str]) -> dict:
+                return paired_difference(np.array([successes(res["per_task"], of_tasks)[1]]),
+                                         np.array([successes(base["per_task"], of_tasks)[1]]), rng)
+            out.append({"row": c["row"], "seed": c["seed"], "step": str(step), "baseline": str(baseline),
+                        "all": diff(tasks), "tasks": {t: diff([t]) for t in tasks}})
     return out
 
 
@@ -266,6 +310,14 @@ def markdown(summary: dict, args: argparse.Namespace) -> str:
         for seed, d in p.get("per_seed", {}).items():
             lo, hi = d["ci95"]
             lines.append(f"| all tasks, seed {seed} alone | {d['mean_points']:+.1f} [{lo:+.1f}, {hi:+.1f}] |")
+        lines.append("")
+    for b in summary.get("against_baseline", []):
+        lines += [f"## {ROW_NAMES.get(ROW_MODES[b['row']], b['row'])} seed {b['seed']} step {b['step']}: this run - "
+                  f"{b['baseline']} (the same row, seed and step, the same episodes)", "",
+                  "| task | points [95% bootstrap] |", "|---|---|"]
+        for task, d in list(b["tasks"].items()) + [("**all tasks**", b["all"])]:
+            lo, hi = d["ci95"]
+            lines.append(f"| {task} | {d['mean_points']:+.1f} [{lo:+.1f}, {hi:+.1f}] |")
         lines.append("")
     lines += ["## Published LIBERO-Goal figures (50 human demos a task, per-step actions, robosuite 1.4)", "",
               "| policy | success % | source |", "|---|---|---|"]

@@ -194,6 +194,39 @@ def test_libero_paired_difference_pairs_episodes_by_initial_state():
     assert p["per_seed"]["1000"]["mean_points"] == 0.0 and p["per_seed"]["1001"]["ci95"] == [100.0, 100.0]
 
 
+def test_libero_against_baseline_pairs_a_cell_with_its_earlier_recording(tmp_path):
+    import json
+
+    import pytest
+
+    from benchmarks import libero
+
+    def cell(wins, order, tasks=("a", "b"), seed=1000):
+        per_task = {t: [{"task_name": t, "init_state": i, "seed": None, "success": (t, i) in wins} for i in order]
+                    for t in tasks}
+        return {"row": "masked", "seed": seed, "train_seconds": 0.0,
+                "steps": {6000: {"eval_seconds": 0.0, "per_task": per_task}}}
+
+    def report(cells):
+        path = tmp_path / "old.json"
+        path.write_text(json.dumps({"cells": [{**c, "steps": {str(s): r for s, r in c["steps"].items()}}
+                                              for c in cells]}))
+        return path
+
+    # task b gains states 0 and 1, logged in another order: +50 on b, 0 on a, +25 over both
+    old = report([cell({("a", 0)}, [0, 1, 2, 3])])
+    new = [cell({("a", 0), ("b", 0), ("b", 1)}, [3, 1, 2, 0])]
+    [b] = libero.against_baseline(new, old)
+    assert (b["row"], b["seed"], b["step"]) == ("masked", 1000, "6000")
+    assert b["tasks"]["a"]["ci95"] == [0.0, 0.0] and b["tasks"]["b"]["mean_points"] == 50.0
+    assert b["all"]["mean_points"] == 25.0
+    assert libero.against_baseline([cell(set(), [0, 1, 2, 3], seed=1001)], old) == []  # no such cell: skipped
+    with pytest.raises(ValueError, match="other episodes"):
+        libero.against_baseline([cell(set(), [0, 1, 2, 4])], old)
+    with pytest.raises(ValueError, match="has tasks"):
+        libero.against_baseline([cell(set(), [0, 1, 2, 3], tasks=("a",))], old)
+
+
 def _successes(per_condition: dict[str, int], episodes: int = 10) -> dict[str, list[bool]]:
     return {c: [i < per_condition.get(c, 8) for i in range(episodes)] for c in CONDITIONS}
 
