@@ -21,6 +21,11 @@ from tiny_configs import TINY_POLICY
 pytestmark = pytest.mark.skipif(importlib.util.find_spec("libero") is None,
                                 reason="LIBERO is not installed (the project's `libero` extra)")
 SUITE = "libero_goal"
+# LIBERO-90 scenes, one of each kind: a kitchen's robot stands at the rig's base, a study's 0.09 m behind it, the
+# living room's on the floor, 0.51 m away
+KITCHEN_TASK = "KITCHEN_SCENE3_turn_on_the_stove"
+STUDY_TASK = "STUDY_SCENE1_pick_up_the_book_and_place_it_in_the_front_compartment_of_the_caddy"
+LIVING_ROOM_TASK = "LIVING_ROOM_SCENE1_pick_up_the_alphabet_soup_and_put_it_in_the_basket"
 BIN = Path(sys.executable).parent
 REPO = Path(__file__).resolve().parents[1]
 
@@ -186,6 +191,8 @@ def test_bad_suites_tasks_and_options_are_refused_with_the_choices(tmp_path, cap
     base = ["--world", "libero", "--repo-id", "local/x", "--root", str(tmp_path / "x")]
     cases = [(base + ["--task", "open_the_fridge"], "--task ['open_the_fridge'] is not a task of libero_goal"),
              (base + ["--suite", "libero_90"], "--suite 'libero_90' has no experts here"),
+             (base + ["--suite", "libero_90", "--unlabeled", "--task", LIVING_ROOM_TASK],
+              f"--task ['{LIVING_ROOM_TASK}']: their scenes are not LIBERO problems whose robot stands where"),
              (base + ["--drawer", "top"], "--drawer is for --world drawer, not --world libero"),
              (["--world", "moon", "--repo-id", "local/x"], "--world 'moon' is unknown")]
     for argv, message in cases:
@@ -266,3 +273,60 @@ def test_unlabeled_exploration_of_a_libero_scene(libero_world):
     frames = render_demo_frames(libero_world, run, range(run.num_frames))
     assert set(frames[2]) == set(libero_world.cameras)
     assert all(np.isfinite(f.depth).all() for f in frames[2].values())
+
+
+def test_a_scene_off_the_rig_builds_and_is_refused_naming_where_its_robot_stands():
+    """LIBERO-90's living room builds on robosuite 1.5 (its floor-standing Panda declares no base), and its robot,
+    on the floor, stands off the rig: a reset says so instead of rendering a view without its table."""
+    from lerobot_peract3d.sim.libero.world import LiberoEpisode, LiberoWorld
+
+    world = LiberoWorld("libero_90", max_cached_scenes=1)
+    try:
+        living_room = world.suite.task_index(LIVING_ROOM_TASK)
+        assert not world.fits_rig(living_room) and world.fits_rig(world.suite.task_index(KITCHEN_TASK))
+        with pytest.raises(ValueError, match=r"puts the robot's base at \[-0.51, 0.0, 0.42\], 0.51 m from"):
+            world.reset_episode(LiberoEpisode(task=living_room, seed=0))
+    finally:
+        world.close()
+
+
+@pytest.mark.slow
+def test_unlabeled_frames_of_libero_90_scenes_on_the_rig(tmp_path):
+    """`--unlabeled` records any suite's scenes that fit the rig, with the rig, bounds and instruction of the
+    LIBERO-Goal datasets, so a policy pretrained on them fine-tunes on LIBERO-Goal."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from conversion import record
+    from conversion.dataset_format import check_schema, dataset_metadata
+    from lerobot_peract3d.sim.libero.world import SCENE_BOUNDS, LiberoSuite
+
+    root = tmp_path / "libero_90"
+    assert record.main(["--world", "libero", "--suite", "libero_90", "--unlabeled", "--poses", "1",
+                        "--repo-id", "local/libero_90", "--root", str(root), "--task", KITCHEN_TASK, STUDY_TASK,
+                        "--episodes", "1", "--seed", "20000"]) == 0
+    check_schema(root)
+    meta = dataset_metadata(root)
+    assert meta["suite"] == "libero_90" and meta["frames"] == schema.UNLABELED_FRAMES
+    assert list(meta["workspace_bounds"]) == list(SCENE_BOUNDS)
+    ds = LeRobotDataset("local/libero_90", root=root, depth_output_unit="m")
+    assert ds.meta.total_episodes == 2 and len(ds) == 4 and schema.ACTION_KEY not in ds.features
+    suite = LiberoSuite("libero_90")
+    assert {ds[i]["task"] for i in range(len(ds))} == {suite.instruction(suite.task_index(t))
+                                                      for t in (KITCHEN_TASK, STUDY_TASK)}
+    for i in range(len(ds)):
+        depth = ds[i][schema.depth_key("front")]
+        assert torch.isfinite(depth).all() and (depth > 0).float().mean() > 0.99
+
+
+def test_unlabeled_all_takes_the_suites_tasks_on_the_rig_and_names_the_rest(capsys):
+    import argparse
+
+    from lerobot_peract3d.sim.libero.env_config import suite_tasks
+    from lerobot_peract3d.sim.libero.recording import LiberoRecording
+
+    recording = LiberoRecording(argparse.Namespace(suite="libero_90", task=["all"], unlabeled=True))
+    living_room = [t for t in suite_tasks("libero_90") if t.startswith("LIVING_ROOM")]
+    assert len(living_room) == 27 and len(recording.tasks) == 90 - 27
+    assert KITCHEN_TASK in recording.tasks and STUDY_TASK in recording.tasks
+    said = capsys.readouterr().err
+    assert "27 tasks of libero_90 are left out, their scenes off the rig" in said and LIVING_ROOM_TASK in said

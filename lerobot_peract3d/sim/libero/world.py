@@ -54,6 +54,16 @@ MUJOCO_CAMERAS = {cam: WRIST_CAMERA_MJ if cam == "wrist" else f"peract3d_{cam}" 
 # cabinet x -0.11..0.15, y -0.36..-0.13, up to 1.13; stove x -0.46..-0.16, y 0.12..0.31; rack x -0.39..-0.12,
 # y -0.46..-0.13, up to 1.27; the table top is at 0.90. The robot's base stands at x = -0.66.
 SCENE_BOUNDS: tuple[float, float, float, float, float, float] = (-0.65, -0.55, 0.80, 0.35, 0.45, 1.80)
+# The rig above and the bounds are placed for the robot's base at RIG_ROBOT_BASE (LIBERO-Goal's table scene); a
+# scene whose base stands further than RIG_BASE_TOLERANCE_M from it is refused. Measured on one placement of every
+# LIBERO-90 scene: the kitchen scenes' base is there (0 m), the study scenes' 0.09 m behind it (their table top at
+# 0.88), the living-room scenes' floor-standing robot 0.51 m away and its table at 0.42, below the bounds.
+RIG_ROBOT_BASE = (-0.66, 0.0, 0.912)
+RIG_BASE_TOLERANCE_M = 0.10
+# LIBERO's problem classes whose robot stands at the rig's base, by the measurement above: what a suite's tasks
+# can be checked against before any env is built
+RIG_PROBLEMS = ("libero_tabletop_manipulation", "libero_kitchen_tabletop_manipulation",
+                "libero_study_tabletop_manipulation")
 
 
 @dataclass(frozen=True)
@@ -156,6 +166,16 @@ def _world_env_class(problem_cls: type, fast_render: bool) -> type:
     import mujoco
 
     class Env(FreesItsOwnRenderer, problem_cls):
+        def _load_robots(self):
+            # LIBERO's floor-standing Panda (the living-room scenes) declares no base, which robosuite 1.5's base
+            # factory cannot build: robosuite's own empty mount stands in for it
+            from robosuite.models.robots.robot_model import create_robot
+
+            for name, config in zip(self.robot_names, self.robot_configs):
+                if config.get("base_type", "default") == "default" and create_robot(name).default_base is None:
+                    config["base_type"] = "NullMount"
+            super()._load_robots()
+
         def _setup_camera(self, mujoco_arena):
             super()._setup_camera(mujoco_arena)
             add_look_at_cameras(mujoco_arena, {MUJOCO_CAMERAS[c]: pose for c, pose in STATIC_CAMERAS.items()})
@@ -278,6 +298,7 @@ class LiberoWorld(RobosuiteArm):
                                  f"{len(states)} fixed initial states")
         env = self.env_for(episode.task)
         self._place(env, episode.task, seed)
+        self._check_on_rig(env, episode.task)
         if episode.init_state is not None:
             state = self.suite.init_states(episode.task)[episode.init_state]
             if state.shape != env.sim.get_state().flatten().shape:
@@ -306,6 +327,21 @@ class LiberoWorld(RobosuiteArm):
                     continue
         raise RuntimeError(f"LIBERO could not place task {task} ({self.suite.task_names[task]}) for seed {seed} "
                            f"in {PLACEMENT_ATTEMPTS} attempts")
+
+    def fits_rig(self, task: int) -> bool:
+        """Whether the task's scene is one whose robot stands where the rig is placed (RIG_PROBLEMS), without
+        building it; reset_episode measures it."""
+        return self.problem(task)["problem_name"] in RIG_PROBLEMS
+
+    def _check_on_rig(self, env, task: int) -> None:
+        robot = env.robots[0]
+        base = np.array(env.sim.data.body_xpos[env.sim.model.body_name2id(robot.robot_model.root_body)])
+        off = float(np.linalg.norm(base - np.asarray(RIG_ROBOT_BASE)))
+        if off > RIG_BASE_TOLERANCE_M:
+            raise ValueError(f"task {task} ({self.suite.task_names[task]}, LIBERO problem "
+                             f"{self.problem(task)['problem_name']}) puts the robot's base at {np.round(base, 3).tolist()}"
+                             f", {off:.2f} m from {list(RIG_ROBOT_BASE)} where this world's cameras and scene bounds "
+                             f"are placed (at most {RIG_BASE_TOLERANCE_M} m): its table is not in their view")
 
     @property
     def instruction(self) -> str:
