@@ -368,7 +368,7 @@ def write_report(cells: list[dict], args: argparse.Namespace, record_seconds: fl
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    record_seconds = 0.0 if args.report_only else record(args)
+    record_seconds = earlier_record_seconds(args.report) if args.report_only else record(args)
     slots, lock = threading.Semaphore(args.jobs), threading.Lock()
     cells: list[dict] = []
 
@@ -395,6 +395,12 @@ def main(argv=None) -> int:
             f.result()
     print(markdown(summarize(cells, args), args))
     return 0
+
+
+def earlier_record_seconds(report: Path) -> float:
+    """The recording time an earlier report of this run holds (a rewritten report keeps it), else 0."""
+    path = report.with_suffix(".json")
+    return float(json.loads(path.read_text()).get("record_seconds", 0.0)) if path.is_file() else 0.0
 
 
 def _finished(args: argparse.Namespace, row: str, seed: int) -> bool:

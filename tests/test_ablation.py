@@ -225,6 +225,10 @@ def test_libero_against_baseline_pairs_a_cell_with_its_earlier_recording(tmp_pat
         libero.against_baseline([cell(set(), [0, 1, 2, 4])], old)
     with pytest.raises(ValueError, match="has tasks"):
         libero.against_baseline([cell(set(), [0, 1, 2, 3], tasks=("a",))], old)
+    # a report rewritten with --report-only keeps the recording time the run that recorded wrote
+    (tmp_path / "run.json").write_text(json.dumps({"record_seconds": 2159.0}))
+    assert libero.earlier_record_seconds(tmp_path / "run") == 2159.0
+    assert libero.earlier_record_seconds(tmp_path / "none") == 0.0
 
 
 def _successes(per_condition: dict[str, int], episodes: int = 10) -> dict[str, list[bool]]:
