@@ -1,14 +1,19 @@
-"""Where a policy's episodes go wrong: its keyframe actions against the expert's, step by step, per condition.
+"""Where a policy's episodes go wrong: its keyframe actions against the expert's, step by step, in any world.
 
     python -m benchmarks.keyframe_errors --checkpoint <run>/checkpoints/last/pretrained_model \\
         --episodes 5 [--conditions open_drawer small_body] [--seed-offset 100000] [--out errors.json]
+    python -m benchmarks.keyframe_errors --world libero --checkpoint <pretrained_model> \\
+        --tasks open_the_middle_drawer_of_the_cabinet --episodes 10 --seed 1000
 
-For each episode (the eval seeds lerobot-eval uses: seed offset + i), the expert first solves it without
-rendering; then the policy acts in the keyframe env from the same start. At each step the policy's action is
-compared with the expert's keyframe of that index: position error (cm), rotation error (deg, up to the gripper's
-half-turn symmetry), gripper command. The first step off by more than 2 cm or 10 deg, or with the wrong gripper,
-names the failure (e.g. "step 1 (grasp): position"). After a deviation the expert's later keyframes no longer
-describe the scene, so only the steps up to the first failure are summarized.
+Drawer: each condition's episodes are the eval seeds lerobot-eval uses (seed offset + seed + i). LIBERO: each
+task's episodes are fresh placements from seed `--seed` on (validation placements by default, never the benchmark's
+fixed initial states), run in the benchmark's protocol (sim/libero/env.py). For each episode the expert first
+solves it without rendering; then the policy acts in the keyframe env from the same start. At each step the
+policy's action is compared with the expert's keyframe of that index: position error (cm), rotation error (deg,
+up to the gripper's half-turn symmetry), gripper command. The first step off by more than 2 cm or 10 deg, or with
+the wrong gripper, names the failure by the expert's keyframe (e.g. "step 1 (grasp): position"). After a
+deviation the expert's later keyframes no longer describe the scene, so only the steps up to the first failure
+are summarized.
 
 `--closed-fingers-at M` is a diagnostic, not a fix: the policy is shown a closed gripper's fingers at M metres
 each (the round training handle stops them at 0.0094) whatever they grip, to tell whether it reads "grasped"
@@ -65,16 +70,18 @@ def with_closed_fingers_at(obs: dict, finger_m: float | None) -> dict:
     return {**obs, "agent_pos": state}
 
 
-def run_episode(env, policy, pre, post, seed: int, env_pre, closed_fingers_at: float | None = None) -> dict:
+def run_episode(env, expert_of, policy, pre, post, seed: int, env_pre, closed_fingers_at: float | None = None
+                ) -> dict:
+    """One episode of a keyframe env; `expert_of(episode)` is the world's scripted expert for it."""
     from lerobot.envs.utils import preprocess_observation
 
     from lerobot_peract3d.sim.demo import record_demo
-    from lerobot_peract3d.sim.drawer.expert import plan
 
     obs, info = env.reset(seed=seed)
-    demo = record_demo(env.world, env.world.episode, plan)
+    demo = record_demo(env.world, env.world.episode, expert_of(env.world.episode))
     expert = demo.keyframe_actions()  # (K, 9)
     obs, info = env.reset(seed=seed)
+    drawn = {k: v for k, v in info.items() if k not in ("task", "is_success")}  # what reset says of the episode
     steps, success = [], False
     for k in range(env.max_keyframes):
         batch = preprocess_observation(with_closed_fingers_at(obs, closed_fingers_at))
@@ -84,54 +91,89 @@ def run_episode(env, policy, pre, post, seed: int, env_pre, closed_fingers_at: f
         with torch.inference_mode():
             action = post(policy.select_action(pre(batch))).numpy().reshape(-1)
         if k < len(expert):
-            steps.append(step_errors(action, expert[k]))
-        obs, _, success, truncated, info = env.step(action)
-        if success or truncated:
+            steps.append({**step_errors(action, expert[k]), "action": action.tolist(), "expert": expert[k].tolist()})
+        obs, _, terminated, truncated, info = env.step(action)
+        success = bool(info["is_success"])  # LIBERO: within the suite's control-step limit
+        if terminated or truncated:
             break
-    failure = None if success else (first_failure(steps, schema.EXPERT_KEYFRAME_NAMES)
-                                    or "no step off tolerance: the drawer did not open")
-    return {"seed": seed, "drawer": info.get("drawer", env.world.episode.drawer), "success": bool(success),
-            "expert_success": bool(demo.success), "failure": failure, "steps": steps}
+    names = demo.keyframe_names()
+    failure = None if success else (first_failure(steps, names) or "no step off tolerance: the task was not done")
+    ended = {k: info[k] for k in ("control_steps", "success_step", "success_after_limit") if k in info}
+    return {"seed": seed, **drawn, "success": bool(success), "expert_success": bool(demo.success),
+            "failure": failure, "expert_keyframes": names, "steps": steps, **ended}
+
+
+def drawer_groups(args):
+    """(condition, its keyframe env, its expert) for each --conditions."""
+    from lerobot_peract3d.sim.drawer.env import DrawerKeyframeEnv
+    from lerobot_peract3d.sim.drawer.expert import plan
+
+    offset = schema.EVAL_SEED_OFFSET if args.seed_offset is None else args.seed_offset
+    for condition in args.conditions:
+        yield condition, DrawerKeyframeEnv(condition=condition, seed_offset=offset), lambda episode: plan
+
+
+def libero_groups(args):
+    """(task, its keyframe env on fresh placements, its expert) for each --tasks of --suite."""
+    from lerobot_peract3d.sim.libero.env import LiberoKeyframeEnv
+    from lerobot_peract3d.sim.libero.experts import EXPERTS
+
+    for name in args.tasks:
+        if name not in EXPERTS:
+            raise SystemExit(f"no expert for task {name!r}; experts exist for {sorted(EXPERTS)}")
+        env = LiberoKeyframeEnv(suite=args.suite, task=name, init_states=False, seed_offset=args.seed_offset or 0)
+        yield name, env, lambda episode, name=name: EXPERTS[name]
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.keyframe_errors", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", type=Path, required=True, help="a pretrained_model folder")
-    ap.add_argument("--episodes", type=int, default=5)
-    ap.add_argument("--conditions", nargs="+", default=list(schema.CONDITIONS), choices=list(schema.CONDITIONS))
-    ap.add_argument("--seed", type=int, default=1000, help="lerobot-eval's --seed (table1 evaluates from 1000)")
-    ap.add_argument("--seed-offset", type=int, default=schema.EVAL_SEED_OFFSET)
+    ap.add_argument("--world", choices=("drawer", "libero"), default="drawer")
+    ap.add_argument("--episodes", type=int, default=5, help="episodes a condition or task")
+    ap.add_argument("--conditions", nargs="+", default=list(schema.CONDITIONS), choices=list(schema.CONDITIONS),
+                    help="drawer: the Table I conditions")
+    ap.add_argument("--suite", default="libero_goal", help="libero: the suite")
+    ap.add_argument("--tasks", nargs="+", default=["all"], help="libero: task names or indices of the suite, or all")
+    ap.add_argument("--seed", type=int, default=1000,
+                    help="lerobot-eval's --seed (drawer: table1 evaluates from 1000; libero: the first placement)")
+    ap.add_argument("--seed-offset", type=int, default=None,
+                    help=f"added to every seed (default: drawer {schema.EVAL_SEED_OFFSET}, as lerobot-eval; libero 0)")
     ap.add_argument("--out", type=Path, default=None, help="write every episode's errors here as JSON")
     ap.add_argument("--closed-fingers-at", type=float, default=None, metavar="M",
                     help="diagnostic: show the policy a closed gripper's fingers at +-M metres (see above)")
     args = ap.parse_args(argv)
 
+    if args.world == "libero":
+        from lerobot_peract3d.sim.libero.env_config import suite_tasks
+
+        names = suite_tasks(args.suite)
+        args.tasks = names if args.tasks == ["all"] else [names[int(t)] if t.isdigit() else t for t in args.tasks]
+
     from lerobot.policies.factory import make_pre_post_processors
 
     from lerobot_peract3d.modeling_peract3d import PerAct3DPolicy
-    from lerobot_peract3d.sim.drawer.env_config import RobosuiteDrawerEnv
-    from lerobot_peract3d.sim.drawer.env import DrawerKeyframeEnv
+    from lerobot_peract3d.sim.env_config import rgbd_env_processors
 
     policy = PerAct3DPolicy.from_pretrained(args.checkpoint)
     policy.eval()
     pre, post = make_pre_post_processors(policy.config, pretrained_path=str(args.checkpoint))
+    env_pre, _ = rgbd_env_processors()  # what lerobot-eval runs before the policy's processors, in every world
     report = {}
-    print("| condition | success | first failure (count) | mean position error at step 0 / 1 (cm) |")
+    print(f"| {'condition' if args.world == 'drawer' else 'task'} | success | first failure (count) | "
+          "mean position error at step 0 / 1 (cm) |")
     print("|---|---|---|---|")
-    for condition in args.conditions:
-        env = DrawerKeyframeEnv(condition=condition, seed_offset=args.seed_offset)
-        env_pre, _ = RobosuiteDrawerEnv(task=condition, seed_offset=args.seed_offset).get_env_processors()
+    for group, env, expert_of in (drawer_groups if args.world == "drawer" else libero_groups)(args):
         try:
-            episodes = [run_episode(env, policy, pre, post, args.seed + i, env_pre, args.closed_fingers_at)
-                        for i in range(args.episodes)]
+            episodes = [run_episode(env, expert_of, policy, pre, post, args.seed + i, env_pre,
+                                    args.closed_fingers_at) for i in range(args.episodes)]
         finally:
             env.close()
-        report[condition] = episodes
+        report[group] = episodes
         failures = Counter(e["failure"] for e in episodes if e["failure"])
         first = [np.mean([e["steps"][k]["position_cm"] for e in episodes if len(e["steps"]) > k] or [np.nan])
                  for k in (0, 1)]
-        print(f"| {condition} | {sum(e['success'] for e in episodes)}/{len(episodes)} | "
+        print(f"| {group} | {sum(e['success'] for e in episodes)}/{len(episodes)} | "
               f"{'; '.join(f'{f} ({n})' for f, n in failures.most_common()) or '-'} | "
               f"{first[0]:.1f} / {first[1]:.1f} |", flush=True)
     if args.out:

@@ -25,11 +25,12 @@ from lerobot_peract3d.sim.libero.experts import EXPERTS
 from lerobot_peract3d.sim.libero.world import LiberoEpisode, LiberoWorld
 
 
-def replay_keyframes(world: LiberoWorld, demo) -> tuple[bool, int]:
-    """Reset the demo's episode and send only its keyframe actions; (success, control steps)."""
+def replay_keyframes(world, demo, actions: np.ndarray | None = None) -> tuple[bool, int]:
+    """Reset the demo's episode and send only its keyframe actions (or `actions` (K, 9) in their place), in any
+    world; (success, control steps)."""
     world.reset_episode(demo.episode)
     gripper_open = True
-    for action in demo.keyframe_actions():
+    for action in demo.keyframe_actions() if actions is None else actions:
         gripper_open = execute_keyframe(world, action, gripper_open)
     return world.success(), world.control_steps
 

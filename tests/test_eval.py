@@ -276,3 +276,27 @@ def test_closed_fingers_diagnostic_rewrites_only_a_closed_grippers_fingers():
     np.testing.assert_allclose(closed[sl["fingers"]], (0.015, -0.015))  # the env's array is not modified
     assert with_closed_fingers_at({"agent_pos": opened}, 0.0094)["agent_pos"] is opened
     assert with_closed_fingers_at({"agent_pos": closed}, None)["agent_pos"] is closed
+
+
+def test_keyframe_margin_moves_one_keyframe_back_along_the_way_into_it():
+    import numpy as np
+
+    from benchmarks.keyframe_margin import moved, substituted
+
+    actions = np.zeros((3, schema.ACTION_DIM))
+    actions[:, 6] = 1.0
+    actions[1, :3] = (0.0, 0.2, 0.0)
+    actions[2, :3] = (0.0, 0.2, 0.2)
+    out = moved(actions, 2, 0.03)
+    np.testing.assert_allclose(out[2, :3], (0.0, 0.2, 0.17))  # 3 cm short, back toward keyframe 1
+    np.testing.assert_array_equal(np.delete(out, 2, axis=0), np.delete(actions, 2, axis=0))
+    np.testing.assert_array_equal(out[2, 3:], actions[2, 3:])
+    np.testing.assert_allclose(moved(actions, 1, 0.05, "next")[1, :3], (0.0, 0.2, 0.05))  # out toward keyframe 2
+    with pytest.raises(ValueError, match="keyframe 0 has no previous keyframe"):
+        moved(actions, 0, 0.01)
+    with pytest.raises(ValueError, match="keyframe 2 has no next keyframe"):
+        moved(actions, 2, 0.01, "next")
+    np.testing.assert_array_equal(substituted(actions, 1, np.arange(9.0))[1], np.arange(9.0))
+    actions[2, :3] = actions[1, :3]
+    with pytest.raises(ValueError, match="keyframe 2 is where keyframe 1 is"):
+        moved(actions, 2, 0.01)

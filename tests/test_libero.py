@@ -84,6 +84,10 @@ def test_every_expert_succeeds_on_two_fresh_placements(task, libero_world):
         assert demo.success, f"{name}, seed {seed}: the expert failed"
         assert demo.num_frames <= libero_world.max_control_steps, f"{name}: {demo.num_frames} control steps"
         assert 2 <= len(demo.keyframes) <= 12 and demo.instruction
+        names = demo.keyframe_names()  # each keyframe named by the waypoint it ends, or the gripper's change
+        closes = int(np.sum(np.diff(np.r_[1.0, demo.gripper_open[demo.keyframes]]) < 0))
+        assert len(names) == len(demo.keyframes) and names.count("close") == closes
+        assert set(names) - {"close", "release"} <= set(demo.waypoints)
 
 
 @pytest.mark.slow
@@ -178,6 +182,30 @@ def test_recorder_writes_a_dataset_that_lerobot_loads_and_stock_lerobot_train_tr
     saved = json.loads((out / "checkpoints" / "last" / "pretrained_model" / "config.json").read_text())
     assert saved["scene_bounds"] == list(meta["workspace_bounds"]) and saved["cameras"] == list(schema.CAMERAS)
     assert sorted(saved["instructions"]) == sorted(suite.instruction(names.index(t)) for t in tasks)
+    # where the trained policy's keyframes leave the expert's, on a fresh placement (never a fixed initial state)
+    from benchmarks import keyframe_errors
+
+    report_path = tmp_path / "errors.json"
+    assert keyframe_errors.main(["--world", "libero", "--checkpoint", str(out / "checkpoints" / "last" /
+                                 "pretrained_model"), "--tasks", tasks[0], "--episodes", "1", "--seed", "1000",
+                                 "--out", str(report_path)]) == 0
+    (episode,) = json.loads(report_path.read_text())[tasks[0]]
+    assert episode["episode_seed"] == 1000 and episode["expert_success"] and not episode["success"]
+    assert episode["expert_keyframes"][:3] == ["above knob", "grasp knob", "close"]
+    assert 1 <= len(episode["steps"]) <= len(episode["expert_keyframes"])
+    assert episode["control_steps"] > 0 and episode["success_step"] is None
+    first = episode["failure"]
+    assert first == "no step off tolerance: the task was not done" or any(
+        first.startswith(f"step {k} ({name}): ") for k, name in enumerate(episode["expert_keyframes"])), first
+    # which of those actions the task survives, each in the expert's keyframes in turn, on the same placement
+    from benchmarks import keyframe_margin
+
+    margin_path = tmp_path / "margin.json"
+    assert keyframe_margin.main(["--substitute", str(report_path), "--tasks", tasks[0], "--json",
+                                 str(margin_path)]) == 0
+    replays = json.loads(margin_path.read_text())["replays"]
+    assert [r["step"] for r in replays] == list(range(len(episode["steps"])))
+    assert all(r["seed"] == 1000 and r["control_steps"] > 0 for r in replays)
 
 
 def test_bad_suites_tasks_and_options_are_refused_with_the_choices(tmp_path, capsys):

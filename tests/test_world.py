@@ -138,6 +138,7 @@ def test_expert_opens_and_keyframe_replay_opens(world, condition, drawer, seed):
     others = [d for d in schema.DRAWERS if d != drawer]
     assert all(world.drawer_opening(d) < 0.02 for d in others)
     assert 4 <= len(demo.keyframes) <= schema.MAX_KEYFRAMES
+    assert demo.keyframe_names() == list(schema.EXPERT_KEYFRAME_NAMES)  # the names the benchmarks report by
     actions = demo.frame_actions()
     assert actions.shape == (demo.num_frames, schema.ACTION_DIM)
     # the keyframe action at a keyframe's predecessor is that keyframe's pose

@@ -38,6 +38,7 @@ class Demo:
     sim_states: list[np.ndarray]  # (T) the simulator's state at each frame, for rendering it later
     press_pose: np.ndarray  # (T, 7) position + xyzw quaternion of the pressing waypoint each frame runs
     # (`Waypoint.press`), NaN where the waypoint does not press
+    waypoints: list[str]  # (T) the name of the waypoint each frame runs (as press_pose assigns frames)
     keyframes: list[int] = field(default_factory=list)
 
     @property
@@ -67,6 +68,16 @@ class Demo:
         return arrived_frames(self.keyframes, self.gripper_open, self.states[:, STATE_SLICES["eef_pos"]],
                               self.states[:, STATE_SLICES["eef_quat"]])
 
+    def keyframe_names(self) -> list[str]:
+        """What each keyframe is, for reports: "close" or "release" where the gripper changes, else the name of
+        the waypoint it ends (the drawer's: schema.EXPERT_KEYFRAME_NAMES)."""
+        names, was_open = [], 1.0  # a demo starts with the gripper open (record_demo)
+        for t in self.keyframes:
+            is_open = float(self.gripper_open[t])
+            names.append(self.waypoints[t] if is_open == was_open else "release" if is_open else "close")
+            was_open = is_open
+        return names
+
     def frame_actions(self) -> np.ndarray:
         """(T, 9): every frame's target is the next keyframe after it (PerAct's demo augmentation)."""
         nxt = next_keyframe_index(self.num_frames, self.keyframes)
@@ -80,11 +91,13 @@ def record_demo(world: World, episode, expert: Expert) -> Demo:
     states, commands, joint_vel, grip, contact, sim_states, press_pose = [], [], [], [], [], [], []
     last_open = [1.0]
     no_press = np.full(7, np.nan)
-    current = [no_press, False]  # the press pose of the waypoint being run; whether the arm has moved in it
+    # the press pose and name of the waypoint being run; whether the arm has moved in it
+    current = [no_press, "", False]
+    waypoint = []
 
     def tracked(waypoints: Iterable[Waypoint]) -> Iterator[Waypoint]:
         for wp in waypoints:
-            current[:] = [np.concatenate([wp.pos, wp.rot.as_quat()]) if wp.press else no_press, False]
+            current[:] = [np.concatenate([wp.pos, wp.rot.as_quat()]) if wp.press else no_press, wp.name, False]
             yield wp
 
     def on_step(command: np.ndarray) -> None:
@@ -98,13 +111,15 @@ def record_demo(world: World, episode, expert: Expert) -> Demo:
         sim_states.append(world.sim_state())
         # a waypoint's frames before the arm moves belong to the rest before it, where a gripper change's
         # keyframe ends (keyframes.find_keyframes), so they press as that rest's waypoint did
-        current[1] = current[1] or bool(np.any(np.abs(joint_vel[-1]) >= STOP_VELOCITY))
-        press_pose.append(current[0] if current[1] else press_pose[-1] if press_pose else no_press)
+        current[2] = current[2] or bool(np.any(np.abs(joint_vel[-1]) >= STOP_VELOCITY))
+        press_pose.append(current[0] if current[2] else press_pose[-1] if press_pose else no_press)
+        waypoint.append(current[1] if current[2] or not waypoint else waypoint[-1])
 
     success = run_waypoints(world, tracked(expert(world)), on_step)
     demo = Demo(episode=episode, instruction=world.instruction, success=success, states=np.stack(states),
                 commands=np.stack(commands), joint_vel=np.stack(joint_vel), gripper_open=np.asarray(grip),
-                contact=np.asarray(contact), sim_states=sim_states, press_pose=np.stack(press_pose))
+                contact=np.asarray(contact), sim_states=sim_states, press_pose=np.stack(press_pose),
+                waypoints=waypoint)
     demo.keyframes = find_keyframes(demo.joint_vel, demo.gripper_open, demo.states[:, :3], demo.states[:, 3:7])
     # PerAct's time input: 1 - 2 k / K with k the keyframes reached so far (the same count the eval env uses)
     reached = np.searchsorted(np.asarray(demo.keyframes), np.arange(demo.num_frames), side="right")
