@@ -89,7 +89,8 @@ def main(argv=None) -> int:
                     raise SystemExit(f"{name}, seed {seed}: no keyframe {args.keyframe!r}; its keyframes: {names}")
                 k = names.index(args.keyframe)
                 for d in args.move_cm:
-                    success, steps = replay_keyframes(world, demo, moved(demo.keyframe_actions(), k, d / 100, args.toward))
+                    actions = moved(demo.keyframe_actions(), k, d / 100, args.toward)
+                    success, steps = replay_keyframes(world, demo, actions)
                     success = bool(success and steps <= world.max_control_steps)
                     ok[d] += success
                     replays.append(dict(task=name, seed=seed, expert_success=bool(demo.success), keyframe=k,

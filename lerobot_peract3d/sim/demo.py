@@ -93,7 +93,7 @@ def record_demo(world: World, episode, expert: Expert) -> Demo:
     no_press = np.full(7, np.nan)
     # the press pose and name of the waypoint being run; whether the arm has moved in it
     current = [no_press, "", False]
-    waypoint = []
+    waypoint_names = []
 
     def tracked(waypoints: Iterable[Waypoint]) -> Iterator[Waypoint]:
         for wp in waypoints:
@@ -113,13 +113,13 @@ def record_demo(world: World, episode, expert: Expert) -> Demo:
         # keyframe ends (keyframes.find_keyframes), so they press as that rest's waypoint did
         current[2] = current[2] or bool(np.any(np.abs(joint_vel[-1]) >= STOP_VELOCITY))
         press_pose.append(current[0] if current[2] else press_pose[-1] if press_pose else no_press)
-        waypoint.append(current[1] if current[2] or not waypoint else waypoint[-1])
+        waypoint_names.append(current[1] if current[2] or not waypoint_names else waypoint_names[-1])
 
     success = run_waypoints(world, tracked(expert(world)), on_step)
     demo = Demo(episode=episode, instruction=world.instruction, success=success, states=np.stack(states),
                 commands=np.stack(commands), joint_vel=np.stack(joint_vel), gripper_open=np.asarray(grip),
                 contact=np.asarray(contact), sim_states=sim_states, press_pose=np.stack(press_pose),
-                waypoints=waypoint)
+                waypoints=waypoint_names)
     demo.keyframes = find_keyframes(demo.joint_vel, demo.gripper_open, demo.states[:, :3], demo.states[:, 3:7])
     # PerAct's time input: 1 - 2 k / K with k the keyframes reached so far (the same count the eval env uses)
     reached = np.searchsorted(np.asarray(demo.keyframes), np.arange(demo.num_frames), side="right")
