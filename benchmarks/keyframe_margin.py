@@ -51,6 +51,22 @@ def substituted(actions: np.ndarray, k: int, action) -> np.ndarray:
     return out
 
 
+def expert_of(world, name: str):
+    """(task index, scripted expert) of a task of the world's suite, refusing a task without one."""
+    from lerobot_peract3d.sim.libero.experts import EXPERTS
+
+    task = world.suite.task_index(name)
+    if name not in EXPERTS:
+        raise SystemExit(f"no expert for task {name!r}; experts exist for {sorted(EXPERTS)}")
+    return task, EXPERTS[name]
+
+
+def replay_within_limit(world, demo, actions: np.ndarray) -> tuple[bool, int]:
+    """Replay `actions` from the demo's start; (LIBERO's success within the suite's control-step limit, steps)."""
+    success, steps = replay_keyframes(world, demo, actions)
+    return bool(success and steps <= world.max_control_steps), steps
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.keyframe_margin", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -69,7 +85,6 @@ def main(argv=None) -> int:
     if args.substitute is not None:
         return substitute(args)
 
-    from lerobot_peract3d.sim.libero.experts import EXPERTS
     from lerobot_peract3d.sim.libero.world import LiberoEpisode, LiberoWorld
 
     world = LiberoWorld(args.suite)
@@ -78,20 +93,17 @@ def main(argv=None) -> int:
     print("|---|---|" + "---|" * len(args.move_cm), flush=True)
     try:
         for name in args.tasks:
-            task = world.suite.task_index(name)
-            if name not in EXPERTS:
-                raise SystemExit(f"no expert for task {name!r}; experts exist for {sorted(EXPERTS)}")
+            task, expert = expert_of(world, name)
             ok = {d: 0 for d in args.move_cm}
             for seed in range(args.first_seed, args.first_seed + args.placements):
-                demo = record_demo(world, LiberoEpisode(task, seed=seed), EXPERTS[name])
+                demo = record_demo(world, LiberoEpisode(task, seed=seed), expert)
                 names = demo.keyframe_names()
                 if args.keyframe not in names:
                     raise SystemExit(f"{name}, seed {seed}: no keyframe {args.keyframe!r}; its keyframes: {names}")
                 k = names.index(args.keyframe)
                 for d in args.move_cm:
-                    actions = moved(demo.keyframe_actions(), k, d / 100, args.toward)
-                    success, steps = replay_keyframes(world, demo, actions)
-                    success = bool(success and steps <= world.max_control_steps)
+                    success, steps = replay_within_limit(world, demo,
+                                                         moved(demo.keyframe_actions(), k, d / 100, args.toward))
                     ok[d] += success
                     replays.append(dict(task=name, seed=seed, expert_success=bool(demo.success), keyframe=k,
                                         move_cm=d, toward=args.toward, success=success, control_steps=steps))
@@ -108,7 +120,6 @@ def main(argv=None) -> int:
 
 
 def substitute(args) -> int:
-    from lerobot_peract3d.sim.libero.experts import EXPERTS
     from lerobot_peract3d.sim.libero.world import LiberoEpisode, LiberoWorld
 
     report = json.loads(args.substitute.read_text())
@@ -120,18 +131,17 @@ def substitute(args) -> int:
         for name in args.tasks:
             if name not in report:
                 raise SystemExit(f"{args.substitute} has no episodes of {name!r}; it has {sorted(report)}")
-            task = world.suite.task_index(name)
+            task, expert = expert_of(world, name)
             tally: dict[tuple[int, str], list[bool]] = {}
             for episode in report[name]:
                 seed = episode["episode_seed"]
-                demo = record_demo(world, LiberoEpisode(task, seed=seed), EXPERTS[name])
+                demo = record_demo(world, LiberoEpisode(task, seed=seed), expert)
                 if demo.keyframe_names() != episode["expert_keyframes"]:
                     raise SystemExit(f"{name}, seed {seed}: the expert's keyframes {demo.keyframe_names()} are not "
                                      f"the report's {episode['expert_keyframes']} (another expert recorded it)")
                 for k in range(len(episode["steps"])):
-                    actions = substituted(demo.keyframe_actions(), k, episode["steps"][k]["action"])
-                    success, steps = replay_keyframes(world, demo, actions)
-                    success = bool(success and steps <= world.max_control_steps)
+                    success, steps = replay_within_limit(
+                        world, demo, substituted(demo.keyframe_actions(), k, episode["steps"][k]["action"]))
                     tally.setdefault((k, episode["expert_keyframes"][k]), []).append(success)
                     replays.append(dict(task=name, seed=seed, step=k, success=success, control_steps=steps,
                                         policy_success=episode["success"]))
