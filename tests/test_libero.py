@@ -113,6 +113,34 @@ def test_pushing_the_plates_keyframes_replay_with_their_press(libero_world):
 
 
 @pytest.mark.slow
+def test_the_middle_drawers_grasp_presses_so_a_close_a_centimetre_out_still_opens_it(libero_world):
+    """The middle drawer's close keyframe is its grasp's target as sent, behind the bar where the hand stops: a
+    policy's close that lands 1 cm out along the pull (as the trained policy's did) still catches the bar. The top
+    drawer's grasp stays as reached (pressing there lost its bowl task on a few placements)."""
+    from benchmarks.keyframe_margin import moved, replay_within_limit
+    from lerobot_peract3d.sim.demo import record_demo
+    from lerobot_peract3d.sim.libero.experts import EXPERTS
+    from lerobot_peract3d.sim.libero.world import LiberoEpisode
+
+    name = "open_the_middle_drawer_of_the_cabinet"
+    demo = record_demo(libero_world, LiberoEpisode(task=task_names().index(name), seed=7), EXPERTS[name])
+    assert demo.success
+    names = demo.keyframe_names()
+    close = names.index("close")
+    pressing = [k for k, t in enumerate(demo.keyframes) if np.isfinite(demo.press_pose[t]).all()]
+    assert pressing == [close - 1, close] and names[close - 1] == "grasp handle"  # the arrival, then the close
+    actions = demo.keyframe_actions()
+    behind = np.linalg.norm(actions[close, :3] - demo.states[demo.keyframes[close], :3])
+    assert behind > 0.008, f"the close keyframe lies {behind * 100:.2f} cm from where the hand stopped"
+    ok, steps = replay_within_limit(libero_world, demo, moved(actions, close, 0.01, toward="next"))
+    assert ok, f"a close 1 cm out along the pull failed ({steps} steps)"
+
+    top = "open_the_top_drawer_and_put_the_bowl_inside"
+    demo = record_demo(libero_world, LiberoEpisode(task=task_names().index(top), seed=7), EXPERTS[top])
+    assert demo.success and not np.isfinite(demo.press_pose[demo.keyframes]).all(axis=1).any()
+
+
+@pytest.mark.slow
 def test_expert_keyframes_replayed_through_the_eval_env_from_a_fixed_initial_state_succeed(libero_world):
     """The eval env's protocol (LIBERO's fixed initial state, 10 settling steps, its success, the 300-step limit)
     and the policy's action space: the expert's own keyframe actions, sent one by one through lerobot-eval's

@@ -40,8 +40,15 @@ DRAWER_JOINT = {"top": f"{CABINET}_top_level", "middle": f"{CABINET}_middle_leve
 # pre-grasp in front of the handle; at the middle drawer the hand (20 cm tall) is then clear of the plate's rim
 HANDLE_STANDOFF_M: dict[str, float | None] = {"top": None, "middle": 0.15}  # None: straight to the handle
 HANDLE_PAD_OFFSET_M = 0.004  # grip site this far in front of the bar's centre along the approach
+# The middle drawer's grasp presses: its target (the keyframe) lies this far behind the bar's centre along the
+# approach, where the bar stops the hand, so a close that lands up to 1.5 cm out still catches the bar
+# (benchmarks.keyframe_margin; docs/results/decision_rules/decision_rule_pressed_middle_handle.txt). None: the
+# grasp as reached, HANDLE_PAD_OFFSET_M in front (at the top drawer a pressed grasp lost the bowl task 2-3 of 50).
+HANDLE_PRESS_DEPTH_M: dict[str, float | None] = {"top": None, "middle": 0.01}
 HANDLE_PITCH_DEG = 20.0  # approach pitched down: lifts the hand's lower end over the plate's rim
-DRAWER_PULL_M = 0.165  # LIBERO counts a drawer open past 0.14 m; its slide stops at 0.16 m
+# LIBERO counts a drawer open past 0.14 m; its slide stops at 0.16 m. The pull starts from the grasp's target, which
+# the press puts 1.4 cm nearer the cabinet, and ends past the stop
+DRAWER_PULL_M = {"top": 0.165, "middle": 0.18}
 # Bowl (akita black bowl): its wall spans radius ~3.8-5.6 cm, up to 5.2 cm above the body origin (its bottom).
 BOWL_GRASP_RADIUS_M = 0.047
 BOWL_GRASP_HEIGHT_M = 0.034  # grip site above the bowl's origin: the pads pinch the wall's faces below its top edge
@@ -159,12 +166,14 @@ def open_drawer(world, drawer: str) -> Iterator[Waypoint]:
     """Grasp the drawer's handle from the front, pull it out to its stop, let go."""
     bar, pull = drawer_handle(world, drawer)
     rot = handle_grasp_rotation(pull, world.grip_pose()[1])
-    grasp = bar - HANDLE_PAD_OFFSET_M * rot.as_matrix()[:, 2]
+    approach = rot.as_matrix()[:, 2]
+    depth = HANDLE_PRESS_DEPTH_M[drawer]
+    grasp = bar - HANDLE_PAD_OFFSET_M * approach if depth is None else bar + depth * approach
     standoff = HANDLE_STANDOFF_M[drawer]
     if standoff is not None:
         yield Waypoint("pregrasp handle", grasp + standoff * pull, rot, GRIPPER_OPEN)
-    yield Waypoint("grasp handle", grasp, rot, GRIPPER_OPEN, then_gripper=GRIPPER_CLOSE)
-    yield Waypoint("pull", grasp + DRAWER_PULL_M * pull, rot, GRIPPER_CLOSE, then_gripper=GRIPPER_OPEN)
+    yield Waypoint("grasp handle", grasp, rot, GRIPPER_OPEN, then_gripper=GRIPPER_CLOSE, press=depth is not None)
+    yield Waypoint("pull", grasp + DRAWER_PULL_M[drawer] * pull, rot, GRIPPER_CLOSE, then_gripper=GRIPPER_OPEN)
 
 
 # ---- the bowl ----
