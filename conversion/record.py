@@ -192,6 +192,12 @@ def recorded_seeds(root: Path, groups: dict[str, dict[str, int]]) -> dict[str, l
     return {name: sorted(seeds) for name, seeds in done.items()}
 
 
+def interrupted(e: BaseException) -> bool:
+    """SIGINT, also where it lands inside compiled code (robosuite's numba kernels), which CPython then reports as a
+    SystemError caused by the KeyboardInterrupt."""
+    return isinstance(e, KeyboardInterrupt) or isinstance(e.__cause__ or e.__context__, KeyboardInterrupt)
+
+
 def _record(args: argparse.Namespace, recording, writer: DatasetWriter, done: dict[str, list[int]]) -> tuple[int, int]:
     """Record each group's episodes; returns (expert attempts, failed attempts)."""
     from lerobot_peract3d.sim.demo import record_demo, render_demo_frames
@@ -232,9 +238,13 @@ def _record(args: argparse.Namespace, recording, writer: DatasetWriter, done: di
                 writer.write(rows)
                 recorded += 1
                 bar.update(1)
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, SystemError) as e:
+        if not interrupted(e):
+            raise
         bar.close()
         print(f"\ninterrupted: {writer.episodes} finished episodes are saved; continue with --resume", file=sys.stderr)
+        if not isinstance(e, KeyboardInterrupt):
+            raise KeyboardInterrupt from e
         raise
     finally:
         bar.close()

@@ -194,6 +194,41 @@ def test_killed_mid_episode_keeps_finished_episodes_and_resumes(tmp_path):
     assert seeds.tolist() == [10, 11]  # the resumed run went on from the next seed
 
 
+def test_sigint_reported_from_compiled_code_is_the_same_clean_stop(tmp_path, monkeypatch, capsys):
+    """SIGINT that lands inside robosuite's numba kernels reaches Python as a SystemError caused by the
+    KeyboardInterrupt: the recorder stops as cleanly as for a plain SIGINT (finished episodes committed, exit 130).
+    The kernel's report is raised here at the second episode; the first episode is recorded for real."""
+    import lerobot_peract3d.sim.demo as demo_module
+
+    real, calls = demo_module.record_demo, []
+
+    def record_then_interrupted(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            try:
+                raise KeyboardInterrupt
+            except KeyboardInterrupt as e:
+                raise SystemError("opspace_matrices returned a result with an exception set") from e
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(demo_module, "record_demo", record_then_interrupted)
+    root = tmp_path / "ds"
+    assert record.main(_args(root, "--episodes", "3", "--seed", "10", "--frames", "keyframes")) == 130
+    assert "interrupted: 1 finished episodes are saved" in capsys.readouterr().err
+    assert open_dataset(REPO, root).meta.total_episodes == 1 and not staging_dir(root).exists()
+
+
+def test_a_system_error_of_another_cause_is_not_taken_for_an_interrupt():
+    assert not record.interrupted(SystemError("a bug"))
+    try:
+        try:
+            raise ValueError("inner")
+        except ValueError as e:
+            raise SystemError("wrapped") from e
+    except SystemError as e:
+        assert not record.interrupted(e)
+
+
 def test_offline_by_repo_id_from_hf_lerobot_home(recorded, tmp_path):
     """A dataset under $HF_LEROBOT_HOME/<repo_id> opens by repo id alone with the Hub switched off."""
     import shutil
