@@ -7,8 +7,9 @@ initial states, and set the published figures beside them.
 
 1. records `--demos` expert demos a task of all ten tasks with `conversion.record --world libero` (placement seeds
    from 0, PerAct's replay: keyframes and every 10th frame), unless the dataset is there;
-2. trains each row (`--rows`, PerAct = reconstruction none, masked) at each training seed (`--seeds`) with
-   `configs/libero_goal.json` and stock `lerobot-train`, one thread each, `--jobs` steps at a time;
+2. trains each row (`--rows`, PerAct = reconstruction none, masked; pretrained = masked fine-tuned from the
+   `--pretrained` checkpoint) at each training seed (`--seeds`) with `configs/libero_goal.json` and stock
+   `lerobot-train`, one thread each, `--jobs` steps at a time;
 3. evaluates every checkpoint with `lerobot-eval --env.type=libero_rgbd --env.task=libero_goal`: every task from
    the benchmark's fixed initial states 0..49 in order (`--eval.n_episodes=50`, LIBERO's protocol: 10 settling
    steps, LIBERO's own success, 300 control steps), each episode logged (control steps, the step of its success);
@@ -17,7 +18,8 @@ initial states, and set the published figures beside them.
 4. writes the report (`--report` .json / .md / .png): success per task and row with Wilson 95% intervals, each
    seed and their mean, the control steps used, successes after the limit (failures in the headline figure),
    training and evaluation time, and the published LIBERO-Goal figures beside them; with `--baseline`, each cell
-   paired with the same row, seed and step of an earlier report (another recording of the demos, say).
+   paired with the same row, seed and step of an earlier report (another recording of the demos, say); the paired
+   differences masked - PerAct, and pretrained - masked and - PerAct where those rows ran.
 Every step is a real CLI run; a finished one is reused (a training must hold the run's recipe and data).
 """
 
@@ -43,7 +45,11 @@ SUITE = "libero_goal"
 REPO_ID = "local/libero_goal"
 DEMO_SEED = 0  # training placements: seeds from 0 per task
 VALIDATION_SEED = 1000  # validation placements: seeds from 1000 per task, never the benchmark's fixed states
-ROW_MODES = {"PerAct": "none", "masked": "masked"}
+ROW_MODES = {"PerAct": "none", "masked": "masked", "pretrained": "masked"}
+# a row's name in the reports; "pretrained" is fine-tuned from --pretrained (an objective="pretrain" checkpoint)
+ROW_LABELS = {"PerAct": ROW_NAMES["none"], "masked": ROW_NAMES["masked"], "pretrained": "pretrained + masked"}
+# the paired differences a report gives, where both rows ran: (row, baseline)
+PAIRS = (("masked", "PerAct"), ("pretrained", "masked"), ("pretrained", "PerAct"))
 # Published LIBERO-Goal success (%), with their sources; all use LIBERO's 50 human demos a task, per-step actions
 # and robosuite 1.4
 PUBLISHED = {
@@ -61,7 +67,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--demos", type=int, default=None, help="expert demos a task (default: the config's dataset's)")
     ap.add_argument("--steps", type=int, default=None, help="training steps (default: the config's)")
-    ap.add_argument("--rows", nargs="+", default=list(ROW_MODES), choices=list(ROW_MODES))
+    ap.add_argument("--rows", nargs="+", default=["PerAct", "masked"], choices=list(ROW_MODES),
+                    help="PerAct and masked train from scratch; pretrained fine-tunes --pretrained")
+    ap.add_argument("--pretrained", type=Path, default=None,
+                    help="with --rows pretrained: the pretrained_model folder of an objective=pretrain training")
     ap.add_argument("--seeds", nargs="+", type=int, default=[1000, 1001], help="training seeds")
     ap.add_argument("--episodes", type=int, default=50, help="episodes a task (the benchmark: 50 initial states)")
     ap.add_argument("--validate", action="store_true",
@@ -77,6 +86,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--baseline", type=Path, default=None,
                     help="a committed report's .json: pair each cell with its cell of the same row, seed and step")
     args = ap.parse_args(argv)
+    if ("pretrained" in args.rows) != (args.pretrained is not None):
+        ap.error("--rows pretrained fine-tunes --pretrained: pass both or neither")
     recipe = json.loads(Path(CONFIG).read_text())
     args.steps = args.steps or recipe["steps"]
     args.data = Path(recipe["dataset"]["root"]) if args.demos is None else Path(f"data/libero_goal_{args.demos}demos")
@@ -118,6 +129,10 @@ def train(args: argparse.Namespace, row: str, seed: int, slots: threading.Semaph
     train_dir = folder / "train"
     last = train_dir / "checkpoints" / f"{args.steps:06d}"
     policy_args = [f"reconstruction={ROW_MODES[row]}", f"scheduler_decay_steps={args.steps}"]
+    extra = []
+    if row == "pretrained":  # LeRobot's fine-tuning: every weight from the checkpoint, optimizer and schedule fresh
+        policy_args.append("objective=policy")
+        extra = [f"--policy.path={args.pretrained}"]
     seconds_file = folder / "train_seconds.json"
     if not last.is_dir():
         if train_dir.exists():
@@ -125,11 +140,13 @@ def train(args: argparse.Namespace, row: str, seed: int, slots: threading.Semaph
         start = time.perf_counter()
         save = min(args.checkpoint_steps or [args.steps])
         run(train_command(CONFIG, args.data, train_dir, args.steps, repo_id=REPO_ID, seed=seed,
-                          save_freq=save if args.steps % save == 0 else args.steps, policy_args=policy_args),
+                          save_freq=save if args.steps % save == 0 else args.steps, policy_args=policy_args,
+                          extra=extra),
             train_dir.with_suffix(".log"), threads=1, slots=slots)
         seconds_file.parent.mkdir(parents=True, exist_ok=True)
         seconds_file.write_text(json.dumps({"train_seconds": time.perf_counter() - start}))
-    check_trained_with(last, training_recipe(CONFIG, args.data, policy_args))
+    started_from = [f"pretrained_path={args.pretrained}"] if row == "pretrained" else []
+    check_trained_with(last, training_recipe(CONFIG, args.data, policy_args + started_from))
     seconds = json.loads(seconds_file.read_text())["train_seconds"] if seconds_file.is_file() else None
     return {"folder": folder, "train_seconds": seconds}
 
@@ -211,31 +228,34 @@ def summarize(cells: list[dict], args: argparse.Namespace) -> dict:
             n = sum(t["episodes"] for t in entry["tasks"].values())
             entry["wilson95"] = list(wilson(total, n))
     summary = {"rows": out, "paired": paired(cells)}
+    others = {f"{row} - {base}": p for row, base in PAIRS[1:] if (p := paired(cells, row, base))}
+    if others:
+        summary["paired_rows"] = others
     if args.baseline is not None:
         summary["against_baseline"] = against_baseline(cells, args.baseline)
     return summary
 
 
-def paired(cells: list[dict]) -> dict:
-    """masked - PerAct at the step both evaluated, over the seeds both have, episodes paired by seed, task and
-    initial state (or placement seed): per task and over all tasks, and each seed alone over all tasks (points, 95%
-    bootstrap interval)."""
+def paired(cells: list[dict], row: str = "masked", base: str = "PerAct") -> dict:
+    """row - base (masked - PerAct by default) at the step both evaluated, over the seeds both have, episodes paired
+    by seed, task and initial state (or placement seed): per task and over all tasks, and each seed alone over all
+    tasks (points, 95% bootstrap interval)."""
     by = {(c["row"], c["seed"]): c for c in cells}
-    seeds = sorted(s for (r, s) in by if r == "masked" and ("PerAct", s) in by)
-    steps = sorted({st for s in seeds for st in by[("masked", s)]["steps"]} & {st for s in seeds for st in by[("PerAct", s)]["steps"]})
+    seeds = sorted(s for (r, s) in by if r == row and (base, s) in by)
+    steps = sorted({st for s in seeds for st in by[(row, s)]["steps"]} & {st for s in seeds for st in by[(base, s)]["steps"]})
     if not seeds or not steps:
         return {}
     step = steps[-1]
 
-    def matrix(row: str, tasks: list[str], of_seeds=seeds) -> np.ndarray:  # (seeds, episodes) 0/1, a fixed order
-        return np.array([successes(by[(row, s)]["steps"][step]["per_task"], tasks)[1] for s in of_seeds])
+    def matrix(of_row: str, tasks: list[str], of_seeds=seeds) -> np.ndarray:  # (seeds, episodes) 0/1, fixed order
+        return np.array([successes(by[(of_row, s)]["steps"][step]["per_task"], tasks)[1] for s in of_seeds])
 
-    tasks = sorted(by[("masked", seeds[0])]["steps"][step]["per_task"])
+    tasks = sorted(by[(row, seeds[0])]["steps"][step]["per_task"])
     rng = np.random.default_rng(0)
-    out = {"step": str(step), "seeds": seeds, "all": paired_difference(matrix("masked", tasks), matrix("PerAct", tasks), rng)}
-    out["tasks"] = {t: paired_difference(matrix("masked", [t]), matrix("PerAct", [t]), rng) for t in tasks}
+    out = {"step": str(step), "seeds": seeds, "all": paired_difference(matrix(row, tasks), matrix(base, tasks), rng)}
+    out["tasks"] = {t: paired_difference(matrix(row, [t]), matrix(base, [t]), rng) for t in tasks}
     if len(seeds) > 1:
-        out["per_seed"] = {str(s): paired_difference(matrix("masked", tasks, [s]), matrix("PerAct", tasks, [s]), rng)
+        out["per_seed"] = {str(s): paired_difference(matrix(row, tasks, [s]), matrix(base, tasks, [s]), rng)
                            for s in seeds}
     return out
 
@@ -288,7 +308,7 @@ def markdown(summary: dict, args: argparse.Namespace) -> str:
     for row, by_step in summary["rows"].items():
         for step, entry in by_step.items():
             tasks = sorted(entry["tasks"])
-            lines += [f"## {ROW_NAMES.get(ROW_MODES[row], row)} (reconstruction {ROW_MODES[row]}), step {step}", "",
+            lines += [f"## {ROW_LABELS[row]} (reconstruction {ROW_MODES[row]}), step {step}", "",
                       "| task | success % [Wilson 95%] | successes | after the limit | median control steps |",
                       "|---|---|---|---|---|"]
             for task in tasks:
@@ -300,9 +320,10 @@ def markdown(summary: dict, args: argparse.Namespace) -> str:
             seeds = ", ".join(f"seed {s}: {v['success_pct']:.1f}" for s, v in entry["seeds"].items())
             lo, hi = entry["wilson95"]
             lines += ["", f"Average {entry['mean_pct']:.1f} % [{lo:.1f}-{hi:.1f}] ({seeds}).", ""]
-    if summary["paired"]:
-        p = summary["paired"]
-        lines += [f"## Paired difference, masked - PerAct (step {p['step']}, training seeds {p['seeds']}, the same "
+    for name, p in [("masked - PerAct", summary["paired"]), *summary.get("paired_rows", {}).items()]:
+        if not p:
+            continue
+        lines += [f"## Paired difference, {name} (step {p['step']}, training seeds {p['seeds']}, the same "
                   "episodes)", "", "| task | points [95% bootstrap] |", "|---|---|"]
         for task, d in list(p["tasks"].items()) + [("**all tasks**", p["all"])]:
             lo, hi = d["ci95"]
@@ -312,7 +333,7 @@ def markdown(summary: dict, args: argparse.Namespace) -> str:
             lines.append(f"| all tasks, seed {seed} alone | {d['mean_points']:+.1f} [{lo:+.1f}, {hi:+.1f}] |")
         lines.append("")
     for b in summary.get("against_baseline", []):
-        lines += [f"## {ROW_NAMES.get(ROW_MODES[b['row']], b['row'])} seed {b['seed']} step {b['step']}: this run - "
+        lines += [f"## {ROW_LABELS[b['row']]} seed {b['seed']} step {b['step']}: this run - "
                   f"{b['baseline']} (the same row, seed and step, the same episodes)", "",
                   "| task | points [95% bootstrap] |", "|---|---|"]
         for task, d in list(b["tasks"].items()) + [("**all tasks**", b["all"])]:

@@ -74,12 +74,14 @@ def trained(train_dir: Path, steps: int, cmd: list[str]) -> tuple[Path, float | 
     return last, time.perf_counter() - start
 
 
-def quality(model: Path, out: Path, demos: int) -> dict:
-    """benchmarks.reconstruction_quality of a checkpoint on the validation demos (reused once written)."""
+def quality(model: Path, out: Path, demos: int, data: Path | None = None) -> dict:
+    """benchmarks.reconstruction_quality of a checkpoint on the first `demos` demos of `data` (default: our world's
+    validation demos), reused once written."""
     path = out / "reconstruction_quality.json"
     if not path.is_file():
         run([sys.executable, "-m", "benchmarks.reconstruction_quality", str(model), "--demos", str(demos), "--json",
-             str(path)], out / "reconstruction_quality.log", threads=1)
+             str(path), *(["--data", str(data)] if data is not None else [])], out / "reconstruction_quality.log",
+            threads=1)
     return json.loads(path.read_text())
 
 

@@ -2,6 +2,7 @@
 count, and the report's tables. (The cells themselves are real trainings: python -m benchmarks.ablation.)"""
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -192,6 +193,25 @@ def test_libero_paired_difference_pairs_episodes_by_initial_state():
     p = libero.paired(two)
     assert p["seeds"] == [1000, 1001] and p["all"]["mean_points"] == 50.0
     assert p["per_seed"]["1000"]["mean_points"] == 0.0 and p["per_seed"]["1001"]["ci95"] == [100.0, 100.0]
+    # any two rows: the pretrained row against masked, on the seeds both have
+    three = two + [cell("pretrained", {0, 1, 2}, [1, 0, 3, 2])]
+    p = libero.paired(three, "pretrained", "masked")
+    assert p["seeds"] == [1000] and p["all"]["mean_points"] == 25.0 and p["tasks"]["t"]["mean_points"] == 25.0
+    assert libero.paired(three, "pretrained", "PerAct")["all"]["mean_points"] == 25.0
+
+
+def test_libero_pretrained_row_needs_its_checkpoint(tmp_path, capsys):
+    import pytest
+
+    from benchmarks import libero
+
+    with pytest.raises(SystemExit):
+        libero.parse_args(["--rows", "pretrained", "masked"])
+    assert "--pretrained" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        libero.parse_args(["--pretrained", str(tmp_path)])
+    args = libero.parse_args(["--rows", "pretrained", "--pretrained", str(tmp_path), "--demos", "1", "--steps", "5"])
+    assert args.data == Path("data/libero_goal_1demos") and args.pretrained == tmp_path
 
 
 def test_libero_against_baseline_pairs_a_cell_with_its_earlier_recording(tmp_path):

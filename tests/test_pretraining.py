@@ -196,3 +196,40 @@ def test_pretrain_then_finetune_through_lerobot_train(unlabeled_dataset, recorde
     action = fine.select_action(torch.utils.data.default_collate([ds[0]]))
     assert action.shape == (1, schema.ACTION_DIM) and torch.isfinite(action).all()
     assert any(not torch.equal(v, weights[k]) for k, v in load_file(tuned / "model.safetensors").items())
+
+
+def test_libero_setting_reads_the_pretrained_row_per_demo_count_only_when_every_seed_ran(tmp_path):
+    """benchmarks.pretraining_libero reads benchmarks.libero's per-demo-count reports: pretrained - masked and
+    pretrained - PerAct over the paired episodes, "partial" until the three rows have every seed, and the target
+    (a gain over the masked row at 1 demo a task) only from a complete count."""
+    from benchmarks import libero, pretraining_libero
+
+    def cell(row, seed, wins):
+        eps = [{"task_name": "t", "init_state": i, "seed": None, "success": i in wins, "success_after_limit": False,
+                "success_step": 100 if i in wins else None} for i in range(10)]
+        return {"row": row, "seed": seed, "train_seconds": 1.0, "steps": {5: {"eval_seconds": 1.0, "per_task": {"t": eps}}}}
+
+    args = pretraining_libero.parse_args(["--out", str(tmp_path), "--demos", "1", "--steps", "5", "--seeds", "1000",
+                                          "1001", "--report", str(tmp_path / "report")])
+    grid = libero.parse_args(pretraining_libero.grid_args(args, 1, tmp_path / "pre", report_only=True))
+    assert grid.rows == list(pretraining_libero.ROWS) and grid.episodes == 10 and grid.steps == 5
+
+    def report(cells):
+        libero.write_report(cells, grid, 0.0)
+        return pretraining_libero.reading(args)
+
+    # seed 1000 alone: the differences are there, the reading waits
+    one = [cell("pretrained", 1000, set(range(8))), cell("masked", 1000, {0, 1}), cell("PerAct", 1000, {0, 1, 2})]
+    r = report(one)["demos"]["1"]
+    assert not r["complete"] and r["pretrained_minus"]["masked"]["mean_points"] == 60.0
+    assert r["pretrained_minus"]["masked"]["reading"] == "partial" and report(one)["target_met"] is None
+    # both seeds, the pretrained row ahead on every pair of both: helps, target met
+    both = one + [cell("pretrained", 1001, set(range(9))), cell("masked", 1001, {3}), cell("PerAct", 1001, {4})]
+    read = report(both)
+    r = read["demos"]["1"]
+    assert r["complete"] and r["pretrained_minus"]["masked"]["reading"] == "helps"
+    assert r["pretrained_minus"]["PerAct"]["ci95"][0] > 0 and read["target_met"] is True
+    assert r["mean_pct"] == {"pretrained": 85.0, "masked": 15.0, "PerAct": 20.0}
+    md = pretraining_libero.markdown({"steps": 5, "seeds": [1000, 1001], "episodes": 10, "pretraining": {},
+                                      "reading": read})
+    assert "| 1 | 85.0 % | 15.0 % | 20.0 % | +70.0" in md and "Target" in md and ": met." in md

@@ -40,7 +40,8 @@ def parse(path: Path, args=()) -> TrainPipelineConfig:
 
 def test_table1_configs_parse_and_state_only_their_row():
     assert sorted(p.stem for p in (REPO / "configs").glob("*.json")) == sorted([*CONFIGS, "rlbench_open_drawer",
-                                                                               "libero_goal", "pretrain_drawer"])
+                                                                               "libero_goal", "pretrain_drawer",
+                                                                               "pretrain_libero"])
     cfgs = {name: parse(REPO / "configs" / f"{name}.json") for name in CONFIGS}
     for name, cfg in cfgs.items():
         assert isinstance(cfg.policy, PerAct3DConfig)
@@ -70,6 +71,19 @@ def test_pretraining_config_is_the_masked_recipe_with_the_pretrain_objective():
     for k in ("seed", "batch_size", "steps", "num_workers", "save_freq"):
         assert getattr(pre, k) == getattr(masked, k), k
     assert pre.dataset.depth_output_unit == "m" and pre.dataset.root != masked.dataset.root
+
+
+def test_libero_pretraining_config_is_the_libero_recipe_with_the_pretrain_objective():
+    """configs/pretrain_libero.json differs from configs/libero_goal.json in its objective, data, run length and
+    output only, so a fine-tune from it (which takes the checkpoint's policy config) trains the LIBERO recipe."""
+    pre, goal = parse(REPO / "configs" / "pretrain_libero.json"), parse(REPO / "configs" / "libero_goal.json")
+    pre.validate()
+    assert pre.policy.objective == "pretrain" and goal.policy.objective == "policy"
+    assert pre.policy.scheduler_decay_steps == pre.steps
+    assert dataclasses.replace(pre.policy, objective="policy", scheduler_decay_steps=goal.steps) == goal.policy
+    for k in ("seed", "batch_size", "num_workers"):
+        assert getattr(pre, k) == getattr(goal, k), k
+    assert pre.dataset.depth_output_unit == "m" and pre.dataset.root != goal.dataset.root
 
 
 def test_defaults_are_the_masked_row_of_table1():
