@@ -98,7 +98,8 @@ def grid_args(args: argparse.Namespace, demos: int, pretrained: Path | None, rep
 
 
 def grid_report(args: argparse.Namespace, demos: int) -> Path:
-    return args.out / f"libero_goal_{demos}demos"
+    """One demo count's benchmarks.libero report (its cells, per task), beside this one's."""
+    return args.report.with_name(f"{args.report.name}_{demos}demos")
 
 
 def reading(args: argparse.Namespace) -> dict:
@@ -135,8 +136,8 @@ def markdown(report: dict) -> str:
     lines = ["# Pretraining on LIBERO-90's unlabeled frames, then 1 and 5 demos a LIBERO-Goal task", "",
              f"Pretrained on {pre.get('data', '-')} ({pre.get('steps', '-')} steps, seed {pre.get('seed', '-')}); each "
              f"row trained {report['steps']} steps at seeds {report['seeds']}, evaluated on LIBERO's fixed initial "
-             f"states 0-{report['episodes'] - 1} of every task. The cells: the per-demo-count reports beside this "
-             f"one.", "", "| demos a task | pretrained | masked | PerAct | pretrained - masked | pretrained - PerAct |",
+             f"states 0-{report['episodes'] - 1} of every task. Each demo count's cells, per task: its report beside "
+             f"this one (`_<N>demos`).", "", "| demos a task | pretrained | masked | PerAct | pretrained - masked | pretrained - PerAct |",
              "|---|---|---|---|---|---|"]
     for demos, r in report["reading"]["demos"].items():
         pct = [f"{r['mean_pct'][row]:.1f} %" if row in r["mean_pct"] else "-" for row in ROWS]
