@@ -41,7 +41,7 @@ import numpy as np
 from benchmarks.common import (
     OLD_DEFAULTS, REPO_ID, ROWS, SUMMARY_EFFECT_POINTS, TRAIN_SEED, VALIDATION_DATA, VALIDATION_DEMOS, VALIDATION_SEED,
     check_trained_with, evaluate, paired_difference, recipe_differences, recipe_fields, record_demos, run,
-    train_command, training_recipe,
+    train_command, training_recipe, verdict,
 )
 from lerobot_peract3d.schema import CONDITIONS
 
@@ -252,11 +252,7 @@ def reading(entry: dict) -> dict:
         return {"status": "partial", "rows": {}}
     if all(v["mean"] >= SATURATED_PCT for v in rows.values()):
         return {"status": "saturated", "rows": {}}
-    verdicts = {}
-    for r, p in entry["paired"].items():
-        low, high = p["ci95"]
-        verdicts[r] = "helps" if low > 0 else "hurts" if high < 0 else "no difference we can detect"
-    return {"status": "read", "rows": verdicts}
+    return {"status": "read", "rows": {r: verdict(p["ci95"]) for r, p in entry["paired"].items()}}
 
 
 def markdown(cells: list[dict], summary: dict, conditions: list[str], episodes: int) -> str:

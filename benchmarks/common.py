@@ -71,6 +71,12 @@ def train_command(config: str | Path, data: Path, output_dir: Path, steps: int, 
     return cmd + list(extra) + [f"--policy.{a}" for a in policy_args]
 
 
+def verdict(ci95) -> str:
+    """What a rule reads from a paired difference's 95% interval (points)."""
+    low, high = ci95
+    return "helps" if low > 0 else "hurts" if high < 0 else "no difference we can detect"
+
+
 def paired_difference(row: np.ndarray, baseline: np.ndarray, rng: np.random.Generator) -> dict:
     """Mean difference in success points (row - baseline) over seeds x paired episodes, its 95% bootstrap interval
     (seeds resampled, then episodes within each resampled seed), and the seeds a 5-point difference would need."""

@@ -32,7 +32,7 @@ import numpy as np
 from benchmarks.ablation import SETTINGS, recipe_mismatch
 from benchmarks.common import (
     REPO_ID, ROW_NAMES, TRAIN_SEED, VALIDATION_DATA, VALIDATION_DEMOS, VALIDATION_SEED, evaluate, paired_difference,
-    record_demos, run, train_command,
+    record_demos, run, train_command, verdict,
 )
 from lerobot_peract3d.schema import CONDITIONS
 
@@ -167,7 +167,7 @@ def summarize(finetuned: list[dict], baselines: list[dict], seeds_to_read: int) 
         reading = {"status": "partial", "rows": {}}
     else:
         reading = {"status": "read", "rows": {
-            b: "helps" if p["ci95"][0] > 0 else "hurts" if p["ci95"][1] < 0 else "no difference we can detect"
+            b: verdict(p["ci95"])
             for b, p in paired.items()}}
         reading["target_met"] = rows[ROW]["mean"] >= TARGET_PCT
     return {"rows": rows, "paired": paired, "reading": reading}

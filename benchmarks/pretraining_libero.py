@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 
 from benchmarks import libero
-from benchmarks.common import run, train_command
+from benchmarks.common import run, train_command, verdict
 from benchmarks.pretraining import quality, trained
 
 PRETRAIN_CONFIG = "configs/pretrain_libero.json"
@@ -119,10 +119,8 @@ def reading(args: argparse.Namespace) -> dict:
             p = paired.get(f"pretrained - {base}")
             if p is None:
                 continue
-            lo, hi = p["all"]["ci95"]
-            verdicts[base] = {"mean_points": p["all"]["mean_points"], "ci95": [lo, hi], "seeds": p["seeds"],
-                              "reading": ("partial" if not complete else "helps" if lo > 0 else "hurts" if hi < 0
-                                          else "no difference we can detect")}
+            verdicts[base] = {"mean_points": p["all"]["mean_points"], "ci95": p["all"]["ci95"], "seeds": p["seeds"],
+                              "reading": verdict(p["all"]["ci95"]) if complete else "partial"}
         rows = {row: by_step[str(args.steps)]["mean_pct"] for row, by_step in report["summary"]["rows"].items()
                 if str(args.steps) in by_step}
         out[str(demos)] = {"complete": complete, "seeds": seeds, "mean_pct": rows, "pretrained_minus": verdicts}

@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.ablation import Cell
-from benchmarks.common import VALIDATION_SEED, eval_successes, evaluate, paired_difference, run
+from benchmarks.common import VALIDATION_SEED, eval_successes, evaluate, paired_difference, run, verdict
 from lerobot_peract3d.checkpoint_average import average, default_out
 from lerobot_peract3d.schema import CONDITIONS, EXPERT_KEYFRAME_NAMES
 
@@ -247,12 +247,11 @@ def summarize(per_seed: dict, committed: dict, episodes: int, reference: dict | 
     if against_baseline_run:
         summary["frame_conditions_paired"] = paired_difference(
             as_matrix(candidate, FRAME_CONDITIONS), as_matrix(baseline, FRAME_CONDITIONS), np.random.default_rng(0))
-    low, high = diff["ci95"]
     totals = {name: [int(m[i].sum()) for i in range(len(seeds))] for name, m in matrix.items()}
-    verdict = "helps" if low > 0 else "hurts" if high < 0 else "no difference we can detect"
-    adopted = verdict == "helps" or (verdict != "hurts" and min(totals["tail_average"]) > min(totals["baseline"])
-                                     and sum(totals["tail_average"]) >= sum(totals["baseline"]))
-    summary.update({"paired": diff, "totals": totals, "reading": verdict, "adopted": bool(adopted)})
+    read = verdict(diff["ci95"])
+    adopted = read == "helps" or (read != "hurts" and min(totals["tail_average"]) > min(totals["baseline"])
+                                  and sum(totals["tail_average"]) >= sum(totals["baseline"]))
+    summary.update({"paired": diff, "totals": totals, "reading": read, "adopted": bool(adopted)})
     return summary
 
 
