@@ -13,7 +13,8 @@ policy's action is compared with the expert's keyframe of that index: position e
 up to the gripper's half-turn symmetry), gripper command. The first step off by more than 2 cm or 10 deg, or with
 the wrong gripper, names the failure by the expert's keyframe (e.g. "step 1 (grasp): position"). After a
 deviation the expert's later keyframes no longer describe the scene, so only the steps up to the first failure
-are summarized.
+are summarized. Each step also records the scene's fixture joints after its motion (`World.fixture_joints`:
+drawers, knobs, doors), and each episode where the policy and the expert left them: what the task's goal reads.
 
 `--closed-fingers-at M` is a diagnostic, not a fix: the policy is shown a closed gripper's fingers at M metres
 each (the round training handle stops them at 0.0094) whatever they grip, to tell whether it reads "grasped"
@@ -80,6 +81,7 @@ def run_episode(env, expert_of, policy, pre, post, seed: int, env_pre, closed_fi
     obs, info = env.reset(seed=seed)
     demo = record_demo(env.world, env.world.episode, expert_of(env.world.episode))
     expert = demo.keyframe_actions()  # (K, 9)
+    expert_joints = env.world.fixture_joints()  # where the expert left the drawers, knobs and doors
     obs, info = env.reset(seed=seed)
     drawn = {k: v for k, v in info.items() if k not in ("task", "is_success")}  # what reset says of the episode
     steps, success = [], False
@@ -93,6 +95,8 @@ def run_episode(env, expert_of, policy, pre, post, seed: int, env_pre, closed_fi
         if k < len(expert):
             steps.append({**step_errors(action, expert[k]), "action": action.tolist(), "expert": expert[k].tolist()})
         obs, _, terminated, truncated, info = env.step(action)
+        if k < len(expert):
+            steps[-1]["fixture_joints"] = env.world.fixture_joints()  # after this keyframe's motion
         success = bool(info["is_success"])  # LIBERO: within the suite's control-step limit
         if terminated or truncated:
             break
@@ -100,7 +104,8 @@ def run_episode(env, expert_of, policy, pre, post, seed: int, env_pre, closed_fi
     failure = None if success else (first_failure(steps, names) or "no step off tolerance: the task was not done")
     ended = {k: info[k] for k in ("control_steps", "success_step", "success_after_limit") if k in info}
     return {"seed": seed, **drawn, "success": bool(success), "expert_success": bool(demo.success),
-            "failure": failure, "expert_keyframes": names, "steps": steps, **ended}
+            "failure": failure, "expert_keyframes": names, "steps": steps, "fixture_joints": env.world.fixture_joints(),
+            "expert_fixture_joints": expert_joints, **ended}
 
 
 def drawer_groups(args):

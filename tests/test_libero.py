@@ -222,6 +222,11 @@ def test_recorder_writes_a_dataset_that_lerobot_loads_and_stock_lerobot_train_tr
     assert episode["expert_keyframes"][:3] == ["above knob", "grasp knob", "close"]
     assert 1 <= len(episode["steps"]) <= len(episode["expert_keyframes"])
     assert episode["control_steps"] > 0 and episode["success_step"] is None
+    # the scene's fixture joints after each keyframe and at the end, the expert's too: its knob turned
+    knob = [k for k in episode["expert_fixture_joints"] if "stove" in k]
+    assert len(knob) == 1 and abs(episode["expert_fixture_joints"][knob[0]]) > 0.01
+    assert all(set(s["fixture_joints"]) == set(episode["fixture_joints"]) == set(episode["expert_fixture_joints"])
+               for s in episode["steps"])
     first = episode["failure"]
     assert first == "no step off tolerance: the task was not done" or any(
         first.startswith(f"step {k} ({name}): ") for k, name in enumerate(episode["expert_keyframes"])), first

@@ -137,6 +137,9 @@ def test_expert_opens_and_keyframe_replay_opens(world, condition, drawer, seed):
     assert demo.success and world.drawer_opening(drawer) > SUCCESS_OPENING_M
     others = [d for d in schema.DRAWERS if d != drawer]
     assert all(world.drawer_opening(d) < 0.02 for d in others)
+    joints = world.fixture_joints()  # the drawers' slides, none of the robot's joints
+    assert len(joints) == len(schema.DRAWERS)
+    assert [v for k, v in joints.items() if k.endswith(f"{drawer}_slide")] == [world.drawer_opening(drawer)]
     assert 4 <= len(demo.keyframes) <= schema.MAX_KEYFRAMES
     assert demo.keyframe_names() == list(schema.EXPERT_KEYFRAME_NAMES)  # the names the benchmarks report by
     actions = demo.frame_actions()

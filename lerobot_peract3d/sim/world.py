@@ -12,6 +12,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any, Protocol, runtime_checkable
 
+import mujoco
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -58,6 +59,10 @@ class World(Protocol):
     def success(self) -> bool:
         """The episode's task is done."""
 
+    def fixture_joints(self) -> dict[str, float]:
+        """Every hinge and slide joint outside the robot (drawers, knobs, doors) -> its position (m or rad): what a
+        task did to the scene, for diagnosing an episode (the success test reads some of them)."""
+
     def render_frames(self, cameras: Sequence[str] | None = None, size: tuple[int, int] | None = None
                       ) -> dict[str, CameraFrame]:
         """RGB, metric depth and calibration of `cameras` (default: the whole rig) now, at `size` (H, W; default
@@ -101,6 +106,15 @@ class RobosuiteArm:
     def joint_velocities(self) -> np.ndarray:
         env = self.robosuite_env
         return np.array(env.sim.data.qvel[env.robots[0]._ref_joint_vel_indexes])
+
+    def fixture_joints(self) -> dict[str, float]:
+        env = self.robosuite_env
+        model, data = env.sim.model, env.sim.data
+        robot = env.robots[0]
+        prefixes = (robot.robot_model.naming_prefix, robot.gripper["right"].naming_prefix)
+        hinge_or_slide = (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE)
+        return {name: float(data.qpos[model.jnt_qposadr[j]]) for j in range(model.njnt)
+                if model.jnt_type[j] in hinge_or_slide and not (name := model.joint_id2name(j)).startswith(prefixes)}
 
     def sim_state(self) -> dict[str, np.ndarray]:
         data = self.robosuite_env.sim.data._data
