@@ -92,11 +92,10 @@ def run_episode(env, expert_of, policy, pre, post, seed: int, env_pre, closed_fi
         policy.reset()
         with torch.inference_mode():
             action = post(policy.select_action(pre(batch))).numpy().reshape(-1)
-        if k < len(expert):
-            steps.append({**step_errors(action, expert[k]), "action": action.tolist(), "expert": expert[k].tolist()})
         obs, _, terminated, truncated, info = env.step(action)
-        if k < len(expert):
-            steps[-1]["fixture_joints"] = env.world.fixture_joints()  # after this keyframe's motion
+        if k < len(expert):  # the scene's fixture joints after this keyframe's motion
+            steps.append({**step_errors(action, expert[k]), "action": action.tolist(), "expert": expert[k].tolist(),
+                          "fixture_joints": env.world.fixture_joints()})
         success = bool(info["is_success"])  # LIBERO: within the suite's control-step limit
         if terminated or truncated:
             break

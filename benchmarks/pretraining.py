@@ -166,9 +166,7 @@ def summarize(finetuned: list[dict], baselines: list[dict], seeds_to_read: int) 
     if len(mine) < seeds_to_read:
         reading = {"status": "partial", "rows": {}}
     else:
-        reading = {"status": "read", "rows": {
-            b: verdict(p["ci95"])
-            for b, p in paired.items()}}
+        reading = {"status": "read", "rows": {b: verdict(p["ci95"]) for b, p in paired.items()}}
         reading["target_met"] = rows[ROW]["mean"] >= TARGET_PCT
     return {"rows": rows, "paired": paired, "reading": reading}
 
