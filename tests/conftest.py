@@ -1,8 +1,10 @@
 """Shared fixtures: one real robosuite cabinet world per test session (building one costs ~2 s)."""
 
+import faulthandler
 import os
 import shutil
 import tempfile
+import threading
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -40,6 +42,45 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if SLOW_FIXTURES & set(getattr(item, "fixturenames", ())):
             item.add_marker(pytest.mark.slow)
+
+
+TEST_LIMIT_S = float(os.environ.get("PERACT3D_TEST_LIMIT_S", "1200"))  # the slowest test takes ~2 min on 2 cores
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    """A test still running after TEST_LIMIT_S (env PERACT3D_TEST_LIMIT_S) is stopped: a hung subprocess would
+    otherwise hold the whole run until CI's own limit and say nothing of where it waits."""
+    done = threading.Event()
+    threading.Thread(target=_stop_overrun, args=(item, done), daemon=True, name="test-watchdog").start()
+    try:
+        yield
+    finally:
+        done.set()
+
+
+def _stop_overrun(item, done: threading.Event) -> None:
+    """Past the limit: every thread's stack to the real stderr, the test's subprocesses killed (a test waiting on
+    one then fails with its own message), and if the test still has not returned a minute later, the worker
+    process exits (pytest-xdist reports the test as crashed and goes on with a new worker)."""
+    grace_s = min(60.0, TEST_LIMIT_S)
+    if done.wait(TEST_LIMIT_S):
+        return
+    from processes import kill_tree, process_tree
+
+    capture = item.config.pluginmanager.getplugin("capturemanager")
+    with capture.global_and_fixture_disabled():  # fd 2 is the terminal (or CI's log) again
+        os.write(2, f"\n{item.nodeid} still running after {TEST_LIMIT_S:.0f} s: its threads' stacks, then its "
+                    f"subprocesses killed\n".encode())
+        faulthandler.dump_traceback(2, all_threads=True)
+    for child in process_tree(os.getpid())[1:]:
+        kill_tree(child.pid, dump_python_stacks=True)
+    if done.wait(grace_s):
+        return
+    with capture.global_and_fixture_disabled():
+        os.write(2, f"{item.nodeid} has not returned {grace_s:.0f} s after its subprocesses were killed: "
+                    f"exiting\n".encode())
+    os._exit(1)
 
 
 def pytest_configure(config):

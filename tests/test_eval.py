@@ -3,7 +3,6 @@
 import json
 import os
 import shutil
-import signal
 import socket
 import subprocess
 import sys
@@ -14,6 +13,7 @@ import pytest
 from benchmarks.common import check_demo_drawers, check_trained_with, evaluate, training_recipe, wilson
 from benchmarks.table1 import markdown
 from lerobot_peract3d import schema
+from processes import kill_tree
 from tiny_configs import RECORDED_REPO, RECORDED_SEEDS
 
 BIN = Path(sys.executable).parent
@@ -198,8 +198,10 @@ def test_two_process_training_on_cpu(recorded_dataset, tmp_path):
     accelerate's `--cpu` flag runs a single process; `--multi_gpu` on a machine without GPUs starts torchrun
     ranks that accelerate puts on the CPU.
     """
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
+    # PYTHONFAULTHANDLER: a rank sent SIGABRT prints its threads' stacks, so a hung run says where it waits
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1", "PYTHONFAULTHANDLER": "1"}
     out = tmp_path / "ddp"
+    log_path = tmp_path / "ddp.log"
 
     def launch() -> subprocess.Popen:
         with socket.socket() as sock:  # a free rendezvous port, not the default 29500 another run may hold
@@ -212,22 +214,25 @@ def test_two_process_training_on_cpu(recorded_dataset, tmp_path):
                f"--dataset.root={recorded_dataset}", "--dataset.depth_output_unit=m", "--policy.device=cpu",
                "--policy.push_to_hub=false", "--wandb.enable=false", "--steps=3", "--batch_size=2",
                "--num_workers=0", "--log_freq=1", "--save_freq=3", f"--output_dir={out}"]
-        return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                start_new_session=True)
+        with open(log_path, "w") as log_file:  # a file, not a pipe: nothing left behind can hold it open
+            return subprocess.Popen(cmd, env=env, stdout=log_file, stderr=subprocess.STDOUT)
 
     # ~30 s alone. Beside the rest of the suite on 2 cores the ranks have once finished training and then not exited
-    # (after LeRobot's "End of training"): one more launch, then fail with what they printed.
+    # (after LeRobot's "End of training"): their stacks into the log, the launcher and the ranks killed, one more
+    # launch, then fail with what they printed.
     for attempt in (1, 2):
         proc = launch()
         try:
-            log, _ = proc.communicate(timeout=240)
+            proc.wait(timeout=240)
             break
         except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)  # the launcher and both ranks
-            printed, _ = proc.communicate()
+            kill_tree(proc.pid, dump_python_stacks=True)
             if attempt == 2:
-                pytest.fail(f"two-rank training did not finish in 240 s, twice; its output ends:\n{printed[-4000:]}")
+                printed = "".join(line for line in log_path.open(errors="replace")  # the ranks' stacks, not their
+                                  if not line.startswith("Extension modules"))  # lists of loaded modules
+                pytest.fail(f"two-rank training did not finish in 240 s, twice; its output ends:\n{printed[-8000:]}")
             shutil.rmtree(out, ignore_errors=True)
+    log = log_path.read_text(errors="replace")
     assert proc.returncode == 0, log[-4000:]
     assert "Effective batch size: 2 x 2 = 4" in log
     assert (out / "checkpoints" / "000003" / "pretrained_model" / "model.safetensors").is_file()
