@@ -19,11 +19,16 @@ drawers, knobs, doors), and each episode where the policy and the expert left th
 `--closed-fingers-at M` is a diagnostic, not a fix: the policy is shown a closed gripper's fingers at M metres
 each (the round training handle stops them at 0.0094) whatever they grip, to tell whether it reads "grasped"
 from the finger width. The scene and its physics are unchanged.
+
+`--policy-field KEY=VALUE` changes one of `select_action`'s decoding fields of the loaded checkpoint (as
+lerobot-eval's `--policy.KEY=VALUE` would), e.g. `translation_window_cm=0` (the most likely voxel's centre) or
+`inference_shifts=1` (one pass): how much of an error is the decoding's, on the same episodes.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from collections import Counter
 from collections.abc import Sequence
@@ -36,6 +41,7 @@ from scipy.spatial.transform import Rotation
 from lerobot_peract3d import schema
 from lerobot_peract3d.gripper_symmetry import nearest_mirror
 
+INFERENCE_FIELDS = ("inference_shifts", "translation_window_cm", "inference_patches")  # read at select_action
 POSITION_TOLERANCE_CM = 2.0
 ROTATION_TOLERANCE_DEG = 10.0
 
@@ -129,6 +135,25 @@ def libero_groups(args):
         yield name, env, lambda episode, name=name: EXPERTS[name]
 
 
+def with_inference_fields(config, assignments: Sequence[str]) -> dict:
+    """Set `KEY=VALUE` decoding fields on a loaded policy's config, typed as its defaults are; the fields set. A
+    field the network was trained with (voxel_size, ...) would make the checkpoint another policy: refused."""
+    set_fields = {}
+    for assignment in assignments:
+        key, sep, value = assignment.partition("=")
+        if not sep or key not in INFERENCE_FIELDS:
+            raise SystemExit(f"--policy-field {assignment!r}: give KEY=VALUE with KEY one of {INFERENCE_FIELDS}")
+        kind = type(getattr(config, key))
+        try:
+            typed = kind(value)
+            dataclasses.replace(config, **{key: typed})  # the config's own checks of the value (ranges, choices)
+        except ValueError as err:
+            raise SystemExit(f"--policy-field {assignment!r}: {err}") from None
+        setattr(config, key, typed)
+        set_fields[key] = typed
+    return set_fields
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.keyframe_errors", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -144,6 +169,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed-offset", type=int, default=None,
                     help=f"added to every seed (default: drawer {schema.EVAL_SEED_OFFSET}, as lerobot-eval; libero 0)")
     ap.add_argument("--out", type=Path, default=None, help="write every episode's errors here as JSON")
+    ap.add_argument("--policy-field", action="append", default=[], metavar="KEY=VALUE",
+                    help=f"set a decoding field of the checkpoint's config for this run, one of {INFERENCE_FIELDS}")
     ap.add_argument("--closed-fingers-at", type=float, default=None, metavar="M",
                     help="diagnostic: show the policy a closed gripper's fingers at +-M metres (see above)")
     args = ap.parse_args(argv)
@@ -161,6 +188,8 @@ def main(argv=None) -> int:
 
     policy = PerAct3DPolicy.from_pretrained(args.checkpoint)
     policy.eval()
+    for key, value in with_inference_fields(policy.config, args.policy_field).items():
+        print(f"{key} = {value} (--policy-field)")
     pre, post = make_pre_post_processors(policy.config, pretrained_path=str(args.checkpoint))
     env_pre, _ = rgbd_env_processors()  # what lerobot-eval runs before the policy's processors, in every world
     report = {}

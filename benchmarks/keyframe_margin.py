@@ -9,11 +9,13 @@ the task's margin. For each fresh LIBERO placement (seeds from `--first-seed`, n
 states) the expert records its demo; then its keyframe actions are replayed (`benchmarks.libero_experts`) with one
 keyframe changed:
 - `--move-cm`: the keyframe named `--keyframe` (`Demo.keyframe_names`; the first of that name) moved `d` cm
-  toward the keyframe before it (`--toward previous`: short of it) or after it (`--toward next`), for each `d`;
+  toward the keyframe before it (`--toward previous`: short of it), after it (`--toward next`), or sideways to
+  the way in (`--toward sideways`, level, to its left seen from above; negative `d` to its right), for each `d`;
 - `--substitute`: each keyframe in turn replaced by the policy's action at that step in a `keyframe_errors` report
   of LIBERO episodes (their placements, not `--placements`). The policy chose a step's action from where its own
   earlier keyframes left the arm and the scene: past a step that moved the scene otherwise, read it with care.
-A success is LIBERO's, within the suite's control-step limit.
+A success is LIBERO's, within the suite's control-step limit; each replay also records where it left the scene's
+fixture joints (`World.fixture_joints`: how far a drawer opened).
 """
 
 from __future__ import annotations
@@ -27,18 +29,29 @@ import numpy as np
 from benchmarks.libero_experts import replay_keyframes
 from lerobot_peract3d.sim.demo import record_demo
 
+TOWARD = ("previous", "next", "sideways")
+UP = np.array([0.0, 0.0, 1.0])
+
 
 def moved(actions: np.ndarray, k: int, distance_m: float, toward: str = "previous") -> np.ndarray:
     """(K, 9) keyframe actions with keyframe k's position moved `distance_m` toward the keyframe before it
-    (`previous`: short of it along the arm's way in) or after it (`next`: e.g. a grasp moved out along the pull
-    that follows). The arm's start is not a keyframe, so keyframe 0 has no previous one."""
-    j = k - 1 if toward == "previous" else k + 1
-    if toward not in ("previous", "next") or not (0 <= k < len(actions) and 0 <= j < len(actions)):
-        raise ValueError(f"keyframe {k} has no {toward} keyframe among {len(actions)}")
+    (`previous`: short of it along the arm's way in), toward the keyframe after it (`next`: e.g. a grasp moved out
+    along the pull that follows), or `sideways`: level and square to the way in from the keyframe before, to its
+    left seen from above (negative: to its right; e.g. a pull dragged along the handle's bar). The arm's start is
+    not a keyframe, so keyframe 0 has no previous one."""
+    if toward not in TOWARD:
+        raise ValueError(f"toward must be one of {TOWARD}, not {toward!r}")
+    j = k + 1 if toward == "next" else k - 1
+    if not (0 <= k < len(actions) and 0 <= j < len(actions)):
+        raise ValueError(f"keyframe {k} has no {'next' if toward == 'next' else 'previous'} keyframe among "
+                         f"{len(actions)}")
     way = actions[j, :3] - actions[k, :3]
+    if toward == "sideways":
+        way = np.cross(UP, actions[k, :3] - actions[j, :3])  # level, square to the way in, to its left
     length = float(np.linalg.norm(way))
     if length < 1e-6:
-        raise ValueError(f"keyframe {k} is where keyframe {j} is: no way between them to move along")
+        raise ValueError(f"keyframe {k} is where keyframe {j} is, or straight above or below it: no way between "
+                         f"them to move {toward}")
     out = actions.copy()
     out[k, :3] += distance_m * way / length
     return out
@@ -75,7 +88,7 @@ def main(argv=None) -> int:
     ap.add_argument("--keyframe", default=None, help="with --move-cm: the keyframe to move, by its name (e.g. pull)")
     ap.add_argument("--substitute", type=Path, default=None, help="a keyframe_errors --world libero report")
     ap.add_argument("--move-cm", nargs="+", type=float, default=[0, 1, 2, 3, 4])
-    ap.add_argument("--toward", choices=("previous", "next"), default="previous")
+    ap.add_argument("--toward", choices=TOWARD, default="previous")
     ap.add_argument("--placements", type=int, default=20)
     ap.add_argument("--first-seed", type=int, default=1000)
     ap.add_argument("--json", type=Path, default=None, help="write every replay here")
@@ -89,7 +102,8 @@ def main(argv=None) -> int:
 
     world = LiberoWorld(args.suite)
     rows, replays = [], []
-    print("| task | keyframe | " + " | ".join(f"{d:g} cm toward {args.toward}" for d in args.move_cm) + " |")
+    way = "sideways" if args.toward == "sideways" else f"toward {args.toward}"
+    print("| task | keyframe | " + " | ".join(f"{d:g} cm {way}" for d in args.move_cm) + " |")
     print("|---|---|" + "---|" * len(args.move_cm), flush=True)
     try:
         for name in args.tasks:
@@ -106,7 +120,8 @@ def main(argv=None) -> int:
                                                          moved(demo.keyframe_actions(), k, d / 100, args.toward))
                     ok[d] += success
                     replays.append(dict(task=name, seed=seed, expert_success=bool(demo.success), keyframe=k,
-                                        move_cm=d, toward=args.toward, success=success, control_steps=steps))
+                                        move_cm=d, toward=args.toward, success=success, control_steps=steps,
+                                        fixture_joints=world.fixture_joints()))
             rows.append(dict(task=name, keyframe=args.keyframe, placements=args.placements,
                              successes={str(d): n for d, n in ok.items()}))
             print(f"| {name} | {args.keyframe} | " + " | ".join(f"{ok[d]}/{args.placements}" for d in args.move_cm)
@@ -144,7 +159,7 @@ def substitute(args) -> int:
                         world, demo, substituted(demo.keyframe_actions(), k, episode["steps"][k]["action"]))
                     tally.setdefault((k, episode["expert_keyframes"][k]), []).append(success)
                     replays.append(dict(task=name, seed=seed, step=k, success=success, control_steps=steps,
-                                        policy_success=episode["success"]))
+                                        policy_success=episode["success"], fixture_joints=world.fixture_joints()))
             for (k, keyframe), ok in sorted(tally.items()):
                 print(f"| {name} | {k} ({keyframe}) | {sum(ok)}/{len(ok)} |", flush=True)
     finally:

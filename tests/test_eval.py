@@ -238,6 +238,23 @@ def test_two_process_training_on_cpu(recorded_dataset, tmp_path):
     assert (out / "checkpoints" / "000003" / "pretrained_model" / "model.safetensors").is_file()
 
 
+def test_keyframe_errors_sets_decoding_fields_only_and_checks_their_values():
+    from benchmarks.keyframe_errors import with_inference_fields
+    from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
+
+    config = PerAct3DConfig()
+    assert with_inference_fields(config, ["translation_window_cm=0", "inference_shifts=1"]) == {
+        "translation_window_cm": 0.0, "inference_shifts": 1}
+    assert config.translation_window_cm == 0.0 and config.inference_shifts == 1
+    for bad, message in [("voxel_size=50", "KEY one of"), ("translation_window_cm", "KEY one of"),
+                         ("translation_window_cm=99", "translation_window_cm must be in"),
+                         ("inference_shifts=2", "inference_shifts must be one of"),
+                         ("inference_patches=two", "invalid literal")]:
+        with pytest.raises(SystemExit, match=message):
+            with_inference_fields(config, [bad])
+    assert config.translation_window_cm == 0.0 and config.inference_shifts == 1  # a refused value changes nothing
+
+
 @pytest.mark.slow
 def test_keyframe_errors_name_the_first_failing_step():
     import numpy as np
@@ -283,7 +300,7 @@ def test_closed_fingers_diagnostic_rewrites_only_a_closed_grippers_fingers():
     assert with_closed_fingers_at({"agent_pos": closed}, None)["agent_pos"] is closed
 
 
-def test_keyframe_margin_moves_one_keyframe_back_along_the_way_into_it():
+def test_keyframe_margin_moves_one_keyframe_along_or_across_its_way():
     import numpy as np
 
     from benchmarks.keyframe_margin import moved, substituted
@@ -301,6 +318,13 @@ def test_keyframe_margin_moves_one_keyframe_back_along_the_way_into_it():
         moved(actions, 0, 0.01)
     with pytest.raises(ValueError, match="keyframe 2 has no next keyframe"):
         moved(actions, 2, 0.01, "next")
+    # sideways: level, square to the way in from keyframe 0 (+y), to its left seen from above (-x)
+    np.testing.assert_allclose(moved(actions, 1, 0.02, "sideways")[1, :3], (-0.02, 0.2, 0.0), atol=1e-12)
+    np.testing.assert_allclose(moved(actions, 1, -0.02, "sideways")[1, :3], (0.02, 0.2, 0.0), atol=1e-12)
+    with pytest.raises(ValueError, match="straight above or below it: no way between them to move sideways"):
+        moved(actions, 2, 0.01, "sideways")  # keyframe 2 is straight above keyframe 1
+    with pytest.raises(ValueError, match="toward must be one of"):
+        moved(actions, 1, 0.01, "up")
     np.testing.assert_array_equal(substituted(actions, 1, np.arange(9.0))[1], np.arange(9.0))
     actions[2, :3] = actions[1, :3]
     with pytest.raises(ValueError, match="keyframe 2 is where keyframe 1 is"):

@@ -239,6 +239,7 @@ def test_recorder_writes_a_dataset_that_lerobot_loads_and_stock_lerobot_train_tr
     replays = json.loads(margin_path.read_text())["replays"]
     assert [r["step"] for r in replays] == list(range(len(episode["steps"])))
     assert all(r["seed"] == 1000 and r["control_steps"] > 0 for r in replays)
+    assert all(set(r["fixture_joints"]) == set(episode["fixture_joints"]) for r in replays)  # where each left them
 
 
 def test_bad_suites_tasks_and_options_are_refused_with_the_choices(tmp_path, capsys):
