@@ -66,15 +66,14 @@ def _stop_overrun(item, done: threading.Event) -> None:
     grace_s = min(60.0, TEST_LIMIT_S)
     if done.wait(TEST_LIMIT_S):
         return
-    from processes import kill_tree, process_tree
+    from processes import kill_tree
 
     capture = item.config.pluginmanager.getplugin("capturemanager")
     with capture.global_and_fixture_disabled():  # fd 2 is the terminal (or CI's log) again
         os.write(2, f"\n{item.nodeid} still running after {TEST_LIMIT_S:.0f} s: its threads' stacks, then its "
                     f"subprocesses killed\n".encode())
         faulthandler.dump_traceback(2, all_threads=True)
-    for child in process_tree(os.getpid())[1:]:
-        kill_tree(child.pid, dump_python_stacks=True)
+    kill_tree(os.getpid(), dump_python_stacks=True, include_root=False)  # the test's subprocesses, not this one
     if done.wait(grace_s):
         return
     with capture.global_and_fixture_disabled():

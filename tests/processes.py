@@ -16,14 +16,14 @@ def process_tree(pid: int) -> list[psutil.Process]:
         return []
 
 
-def kill_tree(pid: int, dump_python_stacks: bool = False) -> None:
-    """SIGKILL `pid` and every descendant. torchrun starts each rank with `start_new_session=True`, so killing the
-    launcher's process group leaves the ranks running, holding the pipes the test reads. With `dump_python_stacks`,
-    each process is first sent SIGABRT, which a Python started with PYTHONFAULTHANDLER=1 answers by printing
-    every thread's stack to its stderr: where a hung run waits."""
-    procs = process_tree(pid)
+def kill_tree(pid: int, dump_python_stacks: bool = False, include_root: bool = True) -> None:
+    """SIGKILL every descendant of `pid`, and `pid` itself if `include_root`. torchrun starts each rank with
+    `start_new_session=True`, so killing the launcher's process group leaves the ranks running, holding the pipes
+    the test reads. With `dump_python_stacks`, each process is first sent SIGABRT, which a Python started with
+    PYTHONFAULTHANDLER=1 answers by printing every thread's stack to its stderr: where a hung run waits."""
+    procs = process_tree(pid)[0 if include_root else 1:]
     # this process's own children are left for their Popen to reap, so that its returncode says they were killed
-    others = [p for p in procs if p.pid != os.getpid() and _parent(p) != os.getpid()]
+    others = [p for p in procs if _parent(p) != os.getpid()]
     if dump_python_stacks:
         for p in procs:
             try:
