@@ -47,8 +47,10 @@ HANDLE_PAD_OFFSET_M = 0.004  # grip site this far in front of the bar's centre a
 HANDLE_PRESS_DEPTH_M: dict[str, float | None] = {"top": None, "middle": 0.01}
 HANDLE_PITCH_DEG = 20.0  # approach pitched down: lifts the hand's lower end over the plate's rim
 # LIBERO counts a drawer open past 0.14 m; its slide stops at 0.16 m. The pull starts from the grasp's target, which
-# the press puts 1.4 cm nearer the cabinet, and ends past the stop
-DRAWER_PULL_M = {"top": 0.165, "middle": 0.18}
+# the press puts 1.4 cm nearer the cabinet, and ends past the stop. A pull dragged sideways slips along the bar and
+# leaves the drawer short of the stop: the middle drawer's overshoot keeps it past 0.14 m up to ~2.5 cm of drag
+# either way, where 0.18 m held to ~2 cm (docs/results/decision_rules/decision_rule_middle_drawer_pull22.txt)
+DRAWER_PULL_M = {"top": 0.165, "middle": 0.22}
 # Bowl (akita black bowl): its wall spans radius ~3.8-5.6 cm, up to 5.2 cm above the body origin (its bottom).
 BOWL_GRASP_RADIUS_M = 0.047
 BOWL_GRASP_HEIGHT_M = 0.034  # grip site above the bowl's origin: the pads pinch the wall's faces below its top edge
