@@ -141,6 +141,27 @@ def test_the_middle_drawers_grasp_presses_so_a_close_a_centimetre_out_still_open
 
 
 @pytest.mark.slow
+def test_the_middle_drawers_pull_dragged_two_centimetres_to_the_side_still_opens_it(libero_world):
+    """A policy's pull lands centimetres to the side of the expert's, and a dragged grasp slips along the bar: the
+    middle drawer's pull overshoots the slide's stop far enough that 2 cm of drag either way still leaves the drawer
+    past LIBERO's threshold (at the 18 cm pull, 2 cm to the left failed 15 of 20 placements)."""
+    from benchmarks.keyframe_margin import moved, replay_within_limit
+    from lerobot_peract3d.sim.demo import record_demo
+    from lerobot_peract3d.sim.libero.experts import EXPERTS
+    from lerobot_peract3d.sim.libero.world import LiberoEpisode
+
+    name = "open_the_middle_drawer_of_the_cabinet"
+    demo = record_demo(libero_world, LiberoEpisode(task=task_names().index(name), seed=7), EXPERTS[name])
+    assert demo.success
+    pull = demo.keyframe_names().index("pull")
+    for side_m in (-0.02, 0.02):
+        ok, steps = replay_within_limit(libero_world, demo, moved(demo.keyframe_actions(), pull, side_m,
+                                                                  toward="sideways"))
+        opened = -libero_world.fixture_joints()["wooden_cabinet_1_middle_level"]
+        assert ok, f"the pull {side_m * 100:+.0f} cm sideways: drawer {opened * 100:.1f} cm open, {steps} steps"
+
+
+@pytest.mark.slow
 def test_expert_keyframes_replayed_through_the_eval_env_from_a_fixed_initial_state_succeed(libero_world):
     """The eval env's protocol (LIBERO's fixed initial state, 10 settling steps, its success, the 300-step limit)
     and the policy's action space: the expert's own keyframe actions, sent one by one through lerobot-eval's
