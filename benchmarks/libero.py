@@ -4,6 +4,7 @@ initial states, and set the published figures beside them.
     python -m benchmarks.libero                                    # the whole run (resumes finished steps)
     python -m benchmarks.libero --validate --first-seed 1000 --episodes 5   # fresh placements: choosing on these
     python -m benchmarks.libero --report-only                      # the report of what finished
+    python -m benchmarks.libero --tasks open_the_middle_drawer_of_the_cabinet   # one task's cells: a partial report
 
 1. records `--demos` expert demos a task of all ten tasks with `conversion.record --world libero` (placement seeds
    from 0, PerAct's replay: keyframes and every 10th frame), unless the dataset is there;
@@ -18,8 +19,10 @@ initial states, and set the published figures beside them.
 4. writes the report (`--report` .json / .md / .png): success per task and row with Wilson 95% intervals, each
    seed and their mean, the control steps used, successes after the limit (failures in the headline figure),
    training and evaluation time, and the published LIBERO-Goal figures beside them; with `--baseline`, each cell
-   paired with the same row, seed and step of an earlier report (another recording of the demos, say); the paired
-   differences masked - PerAct, and pretrained - masked and - PerAct where those rows ran.
+   paired with the same row, seed and step of an earlier report (another recording of the demos, say), on the
+   tasks this run evaluated; the paired differences masked - PerAct, and pretrained - masked and - PerAct where
+   those rows ran. With `--tasks`, only those tasks are evaluated and reported: the report's title says how many
+   of the suite's ten it holds, and its averages are over them alone.
 Every step is a real CLI run; a finished one is reused (a training must hold the run's recipe and data).
 """
 
@@ -78,6 +81,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--first-seed", type=int, default=VALIDATION_SEED, help="with --validate: the first placement seed")
     ap.add_argument("--checkpoint-steps", nargs="+", type=int, default=None,
                     help="with --validate: evaluate these saved steps of each training too (default: the last)")
+    ap.add_argument("--tasks", nargs="+", default=None,
+                    help="evaluate and report only these tasks of the suite (default: all ten; fewer: a partial "
+                         "report, e.g. the task whose demos changed first)")
     ap.add_argument("--jobs", type=int, default=2, help="steps at once, one thread each")
     ap.add_argument("--out", type=Path, default=Path("outputs/libero"))
     ap.add_argument("--report", type=Path, default=None,
@@ -88,6 +94,13 @@ def parse_args(argv=None) -> argparse.Namespace:
     args = ap.parse_args(argv)
     if ("pretrained" in args.rows) != (args.pretrained is not None):
         ap.error("--rows pretrained fine-tunes --pretrained: pass both or neither")
+    from lerobot_peract3d.sim.libero.env_config import suite_tasks
+
+    tasks = suite_tasks(SUITE)
+    if args.tasks is not None and (unknown := sorted(set(args.tasks) - set(tasks))):
+        ap.error(f"--tasks {unknown}: not tasks of {SUITE} ({', '.join(tasks)})")
+    args.tasks = [t for t in tasks if args.tasks is None or t in args.tasks]  # the suite's order
+    args.all_tasks = len(args.tasks) == len(tasks)
     recipe = json.loads(Path(CONFIG).read_text())
     args.steps = args.steps or recipe["steps"]
     args.data = Path(recipe["dataset"]["root"]) if args.demos is None else Path(f"data/libero_goal_{args.demos}demos")
@@ -152,11 +165,9 @@ def train(args: argparse.Namespace, row: str, seed: int, slots: threading.Semaph
 
 
 def evaluate(args: argparse.Namespace, checkpoint: Path, out: Path, slots: threading.Semaphore) -> dict:
-    """lerobot-eval of one checkpoint on every task, one process a task (`--jobs` at once; a finished task is
-    reused): per task, each episode's record."""
-    from lerobot_peract3d.sim.libero.env_config import suite_tasks
-
-    tasks = suite_tasks(SUITE)
+    """lerobot-eval of one checkpoint on each of `--tasks`, one process a task (`--jobs` at once; a finished task
+    is reused): per task, each episode's record."""
+    tasks = args.tasks
     with ThreadPoolExecutor(len(tasks)) as pool:
         done = dict(zip(tasks, pool.map(lambda task: evaluate_task(args, checkpoint, task, out / task, slots),
                                         tasks)))
@@ -274,7 +285,8 @@ def successes(per_task: dict[str, list[dict]], tasks: list[str]) -> tuple[list[t
 def against_baseline(cells: list[dict], baseline: Path) -> list[dict]:
     """Each cell of this run minus the cell of the same row, seed and step in a committed report (`--baseline`),
     episodes paired by task and initial state: per task and over all tasks (points, 95% bootstrap interval).
-    Cells the baseline lacks are skipped; the same cell evaluated on other episodes is an error."""
+    The baseline's cell is read on this run's tasks (a partial run pairs on the tasks it has). Cells the baseline
+    lacks are skipped; a task it lacks, or the same cell evaluated on other episodes, is an error."""
     old = {(c["row"], c["seed"]): c for c in json.loads(baseline.read_text())["cells"]}
     rng = np.random.default_rng(0)
     out = []
@@ -284,9 +296,10 @@ def against_baseline(cells: list[dict], baseline: Path) -> list[dict]:
             if base is None:
                 continue
             tasks = sorted(res["per_task"])
-            if sorted(base["per_task"]) != tasks:
-                raise ValueError(f"{baseline}: {c['row']} seed {c['seed']} step {step} has tasks "
-                                 f"{sorted(base['per_task'])}, this run {tasks}")
+            if missing := sorted(set(tasks) - set(base["per_task"])):
+                raise ValueError(f"{baseline}: {c['row']} seed {c['seed']} step {step} has no episodes of "
+                                 f"{missing} (it has tasks {sorted(base['per_task'])})")
+            base = {**base, "per_task": {t: base["per_task"][t] for t in tasks}}
             new_keys, _ = successes(res["per_task"], tasks)
             old_keys, _ = successes(base["per_task"], tasks)
             if new_keys != old_keys:
@@ -304,7 +317,8 @@ def against_baseline(cells: list[dict], baseline: Path) -> list[dict]:
 def markdown(summary: dict, args: argparse.Namespace) -> str:
     protocol = (f"fresh placements from seed {args.first_seed} (validation)" if args.validate
                 else f"LIBERO's fixed initial states 0-{args.episodes - 1}")
-    lines = [f"# LIBERO-Goal, {args.demos} scripted demos a task, {args.steps} steps, {protocol}", ""]
+    partial = "" if args.all_tasks else f", {len(args.tasks)} of the suite's ten tasks (a partial report)"
+    lines = [f"# LIBERO-Goal, {args.demos} scripted demos a task, {args.steps} steps, {protocol}{partial}", ""]
     for row, by_step in summary["rows"].items():
         for step, entry in by_step.items():
             tasks = sorted(entry["tasks"])
@@ -376,7 +390,7 @@ def plot(summary: dict, path: Path) -> None:
 def write_report(cells: list[dict], args: argparse.Namespace, record_seconds: float) -> None:
     summary = summarize(cells, args)
     args.report.parent.mkdir(parents=True, exist_ok=True)
-    report = {"suite": SUITE, "demos_per_task": args.demos, "steps": args.steps, "validate": args.validate,
+    report = {"suite": SUITE, "tasks": args.tasks, "demos_per_task": args.demos, "steps": args.steps, "validate": args.validate,
               "first_seed": args.first_seed if args.validate else None, "episodes_per_task": args.episodes,
               "record_seconds": record_seconds, "published": PUBLISHED, "summary": summary,
               "cells": [{"row": c["row"], "seed": c["seed"], "train_seconds": c["train_seconds"],
@@ -426,10 +440,8 @@ def earlier_record_seconds(report: Path) -> float:
 
 def _finished(args: argparse.Namespace, row: str, seed: int) -> bool:
     folder = cell_folder(args, row, seed)
-    from lerobot_peract3d.sim.libero.env_config import suite_tasks
-
     name = f"validation_{args.first_seed}_{args.steps:06d}" if args.validate else "eval"
-    return all((folder / name / task / "eval_info.json").is_file() for task in suite_tasks(SUITE))
+    return all((folder / name / task / "eval_info.json").is_file() for task in args.tasks)
 
 
 if __name__ == "__main__":

@@ -212,6 +212,13 @@ def test_libero_pretrained_row_needs_its_checkpoint(tmp_path, capsys):
         libero.parse_args(["--pretrained", str(tmp_path)])
     args = libero.parse_args(["--rows", "pretrained", "--pretrained", str(tmp_path), "--demos", "1", "--steps", "5"])
     assert args.data == Path("data/libero_goal_1demos") and args.pretrained == tmp_path
+    assert len(args.tasks) == 10 and args.all_tasks
+    # --tasks: the suite's order kept, a name not in the suite refused by name
+    args = libero.parse_args(["--demos", "1", "--tasks", "turn_on_the_stove", "open_the_middle_drawer_of_the_cabinet"])
+    assert args.tasks == ["open_the_middle_drawer_of_the_cabinet", "turn_on_the_stove"] and not args.all_tasks
+    with pytest.raises(SystemExit):
+        libero.parse_args(["--demos", "1", "--tasks", "open_the_fridge"])
+    assert "open_the_fridge" in capsys.readouterr().err
 
 
 def test_libero_against_baseline_pairs_a_cell_with_its_earlier_recording(tmp_path):
@@ -243,8 +250,11 @@ def test_libero_against_baseline_pairs_a_cell_with_its_earlier_recording(tmp_pat
     assert libero.against_baseline([cell(set(), [0, 1, 2, 3], seed=1001)], old) == []  # no such cell: skipped
     with pytest.raises(ValueError, match="other episodes"):
         libero.against_baseline([cell(set(), [0, 1, 2, 4])], old)
-    with pytest.raises(ValueError, match="has tasks"):
-        libero.against_baseline([cell(set(), [0, 1, 2, 3], tasks=("a",))], old)
+    # a partial run (task b alone) pairs on its tasks; a task the baseline lacks is an error
+    [b] = libero.against_baseline([cell({("b", 2)}, [0, 1, 2, 3], tasks=("b",))], old)
+    assert list(b["tasks"]) == ["b"] and b["all"]["mean_points"] == 25.0
+    with pytest.raises(ValueError, match=r"no episodes of \['c'\]"):
+        libero.against_baseline([cell(set(), [0, 1, 2, 3], tasks=("a", "c"))], old)
     # a report rewritten with --report-only keeps the recording time the run that recorded wrote
     (tmp_path / "run.json").write_text(json.dumps({"record_seconds": 2159.0}))
     assert libero.earlier_record_seconds(tmp_path / "run") == 2159.0
