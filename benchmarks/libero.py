@@ -390,8 +390,9 @@ def plot(summary: dict, path: Path) -> None:
 def write_report(cells: list[dict], args: argparse.Namespace, record_seconds: float) -> None:
     summary = summarize(cells, args)
     args.report.parent.mkdir(parents=True, exist_ok=True)
-    report = {"suite": SUITE, "tasks": args.tasks, "demos_per_task": args.demos, "steps": args.steps, "validate": args.validate,
-              "first_seed": args.first_seed if args.validate else None, "episodes_per_task": args.episodes,
+    report = {"suite": SUITE, "tasks": args.tasks, "demos_per_task": args.demos, "steps": args.steps,
+              "validate": args.validate, "first_seed": args.first_seed if args.validate else None,
+              "episodes_per_task": args.episodes,
               "record_seconds": record_seconds, "published": PUBLISHED, "summary": summary,
               "cells": [{"row": c["row"], "seed": c["seed"], "train_seconds": c["train_seconds"],
                          "steps": {str(s): {"eval_seconds": r["eval_seconds"], "per_task": r["per_task"]}
