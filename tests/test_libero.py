@@ -112,8 +112,22 @@ def test_pushing_the_plates_keyframes_replay_with_their_press(libero_world):
         assert ok and steps <= libero_world.max_control_steps, f"seed {seed}: replay failed ({steps} steps)"
 
 
+@pytest.fixture(scope="module")
+def middle_drawer_demo(libero_world):
+    """The middle drawer's expert demo on fresh placement 7, recorded once for the tests that replay it altered."""
+    from lerobot_peract3d.sim.demo import record_demo
+    from lerobot_peract3d.sim.libero.experts import EXPERTS
+    from lerobot_peract3d.sim.libero.world import LiberoEpisode
+
+    name = "open_the_middle_drawer_of_the_cabinet"
+    demo = record_demo(libero_world, LiberoEpisode(task=task_names().index(name), seed=7), EXPERTS[name])
+    assert demo.success
+    return demo
+
+
 @pytest.mark.slow
-def test_the_middle_drawers_grasp_presses_so_a_close_a_centimetre_out_still_opens_it(libero_world):
+def test_the_middle_drawers_grasp_presses_so_a_close_a_centimetre_out_still_opens_it(libero_world,
+                                                                                       middle_drawer_demo):
     """The middle drawer's close keyframe is its grasp's target as sent, behind the bar where the hand stops: a
     policy's close that lands 1 cm out along the pull (as the trained policy's did) still catches the bar. The top
     drawer's grasp stays as reached (pressing there lost its bowl task on a few placements)."""
@@ -122,9 +136,7 @@ def test_the_middle_drawers_grasp_presses_so_a_close_a_centimetre_out_still_open
     from lerobot_peract3d.sim.libero.experts import EXPERTS
     from lerobot_peract3d.sim.libero.world import LiberoEpisode
 
-    name = "open_the_middle_drawer_of_the_cabinet"
-    demo = record_demo(libero_world, LiberoEpisode(task=task_names().index(name), seed=7), EXPERTS[name])
-    assert demo.success
+    demo = middle_drawer_demo
     names = demo.keyframe_names()
     close = names.index("close")
     pressing = [k for k, t in enumerate(demo.keyframes) if np.isfinite(demo.press_pose[t]).all()]
@@ -141,18 +153,13 @@ def test_the_middle_drawers_grasp_presses_so_a_close_a_centimetre_out_still_open
 
 
 @pytest.mark.slow
-def test_the_middle_drawers_pull_dragged_two_centimetres_to_the_side_still_opens_it(libero_world):
+def test_the_middle_drawers_pull_dragged_two_centimetres_to_the_side_still_opens_it(libero_world, middle_drawer_demo):
     """A policy's pull lands centimetres to the side of the expert's, and a dragged grasp slips along the bar: the
     middle drawer's pull overshoots the slide's stop far enough that 2 cm of drag either way still leaves the drawer
     past LIBERO's threshold (at the 18 cm pull, 2 cm to the left failed 15 of 20 placements)."""
     from benchmarks.keyframe_margin import moved, replay_within_limit
-    from lerobot_peract3d.sim.demo import record_demo
-    from lerobot_peract3d.sim.libero.experts import EXPERTS
-    from lerobot_peract3d.sim.libero.world import LiberoEpisode
 
-    name = "open_the_middle_drawer_of_the_cabinet"
-    demo = record_demo(libero_world, LiberoEpisode(task=task_names().index(name), seed=7), EXPERTS[name])
-    assert demo.success
+    demo = middle_drawer_demo
     pull = demo.keyframe_names().index("pull")
     for side_m in (-0.02, 0.02):
         ok, steps = replay_within_limit(libero_world, demo, moved(demo.keyframe_actions(), pull, side_m,
