@@ -15,7 +15,8 @@ initial states, and set the published figures beside them.
    the benchmark's fixed initial states 0..49 in order (`--eval.n_episodes=50`, LIBERO's protocol: 10 settling
    steps, LIBERO's own success, 300 control steps), each episode logged (control steps, the step of its success);
    with `--validate`, on fresh placements from `--first-seed` instead (never the fixed states: the validation
-   measure designs are chosen on), into another folder and report;
+   measure designs are chosen on), into another folder and report; with `--checkpoint tail_average`, each
+   training's tail average (`lerobot_peract3d.checkpoint_average`) instead of its last checkpoint;
 4. writes the report (`--report` .json / .md / .png): success per task and row with Wilson 95% intervals, each
    seed and their mean, the control steps used, successes after the limit (failures in the headline figure),
    training and evaluation time, and the published LIBERO-Goal figures beside them; with `--baseline`, each cell
@@ -48,6 +49,7 @@ SUITE = "libero_goal"
 REPO_ID = "local/libero_goal"
 DEMO_SEED = 0  # training placements: seeds from 0 per task
 VALIDATION_SEED = 1000  # validation placements: seeds from 1000 per task, never the benchmark's fixed states
+CHECKPOINTS = ("last", "tail_average")  # --checkpoint: which policy of one training is evaluated
 ROW_MODES = {"PerAct": "none", "masked": "masked", "pretrained": "masked"}
 # a row's name in the reports; "pretrained" is fine-tuned from --pretrained (an objective="pretrain" checkpoint)
 ROW_LABELS = {"PerAct": ROW_NAMES["none"], "masked": ROW_NAMES["masked"], "pretrained": "pretrained + masked"}
@@ -81,6 +83,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--first-seed", type=int, default=VALIDATION_SEED, help="with --validate: the first placement seed")
     ap.add_argument("--checkpoint-steps", nargs="+", type=int, default=None,
                     help="with --validate: evaluate these saved steps of each training too (default: the last)")
+    ap.add_argument("--checkpoint", choices=CHECKPOINTS, default="last",
+                    help="which policy of a training to evaluate: its last checkpoint, or the tail average "
+                         "(lerobot_peract3d.checkpoint_average of the last 40 %% of its steps; the training then "
+                         "saves a checkpoint every tenth of its steps)")
     ap.add_argument("--tasks", nargs="+", default=None,
                     help="evaluate and report only these tasks of the suite (default: all ten; fewer: a partial "
                          "report, e.g. the task whose demos changed first)")
@@ -107,6 +113,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     args.demos = args.demos or recipe_demos(args.data)
     if args.report is None:
         args.report = Path("docs/results/libero_goal" + ("_validation" if args.validate else ""))
+    if args.checkpoint == "tail_average" and (args.steps % 10 or args.checkpoint_steps):
+        ap.error(f"--checkpoint tail_average saves every tenth of --steps ({args.steps}, a multiple of 10) and "
+                 "evaluates their tail average only: --checkpoint-steps does not apply")
     if args.validate and not VALIDATION_SEED <= args.first_seed < schema.EVAL_SEED_OFFSET:
         ap.error(f"--first-seed {args.first_seed}: validation placements are seeds in [{VALIDATION_SEED}, "
                  f"{schema.EVAL_SEED_OFFSET})")
@@ -151,7 +160,7 @@ def train(args: argparse.Namespace, row: str, seed: int, slots: threading.Semaph
         if train_dir.exists():
             raise RuntimeError(f"{train_dir} holds an unfinished run: remove it or resume it with lerobot-train")
         start = time.perf_counter()
-        save = min(args.checkpoint_steps or [args.steps])
+        save = args.steps // 10 if args.checkpoint == "tail_average" else min(args.checkpoint_steps or [args.steps])
         run(train_command(CONFIG, args.data, train_dir, args.steps, repo_id=REPO_ID, seed=seed,
                           save_freq=save if args.steps % save == 0 else args.steps, policy_args=policy_args,
                           extra=extra),
@@ -206,9 +215,24 @@ def cell(args: argparse.Namespace, row: str, seed: int, slots: threading.Semapho
     results = {}
     for step in steps:
         checkpoint = trained["folder"] / "train" / "checkpoints" / f"{step:06d}" / "pretrained_model"
-        name = f"validation_{args.first_seed}_{step:06d}" if args.validate else "eval"
-        results[step] = evaluate(args, checkpoint, trained["folder"] / name, slots)
+        if args.checkpoint == "tail_average":
+            checkpoint = tail_average(trained["folder"] / "train")
+        results[step] = evaluate(args, checkpoint, trained["folder"] / eval_folder_name(args, step), slots)
     return {"row": row, "seed": seed, "train_seconds": trained["train_seconds"], "steps": results}
+
+
+def eval_folder_name(args: argparse.Namespace, step: int) -> str:
+    name = f"validation_{args.first_seed}_{step:06d}" if args.validate else "eval"
+    return name + ("_tail_average" if args.checkpoint == "tail_average" else "")
+
+
+def tail_average(train_dir: Path) -> Path:
+    """The training's tail-average policy folder (written once, then reused)."""
+    from lerobot_peract3d import checkpoint_average
+
+    steps = checkpoint_average.tail_steps(checkpoint_average.saved_steps(train_dir))
+    out = checkpoint_average.default_out(train_dir, steps)
+    return out if (out / checkpoint_average.WEIGHTS).is_file() else checkpoint_average.average(train_dir, steps)
 
 
 def summarize(cells: list[dict], args: argparse.Namespace) -> dict:
@@ -318,11 +342,14 @@ def markdown(summary: dict, args: argparse.Namespace) -> str:
     protocol = (f"fresh placements from seed {args.first_seed} (validation)" if args.validate
                 else f"LIBERO's fixed initial states 0-{args.episodes - 1}")
     partial = "" if args.all_tasks else f", {len(args.tasks)} of the suite's ten tasks (a partial report)"
-    lines = [f"# LIBERO-Goal, {args.demos} scripted demos a task, {args.steps} steps, {protocol}{partial}", ""]
+    policy = (", each training's tail average (its checkpoints of the last 40 % of the steps)"
+              if args.checkpoint == "tail_average" else "")
+    lines = [f"# LIBERO-Goal, {args.demos} scripted demos a task, {args.steps} steps{policy}, {protocol}{partial}", ""]
     for row, by_step in summary["rows"].items():
         for step, entry in by_step.items():
             tasks = sorted(entry["tasks"])
-            lines += [f"## {ROW_LABELS[row]} (reconstruction {ROW_MODES[row]}), step {step}", "",
+            which = ", tail average" if args.checkpoint == "tail_average" else ""
+            lines += [f"## {ROW_LABELS[row]} (reconstruction {ROW_MODES[row]}), step {step}{which}", "",
                       "| task | success % [Wilson 95%] | successes | after the limit | median control steps |",
                       "|---|---|---|---|---|"]
             for task in tasks:
@@ -391,7 +418,7 @@ def write_report(cells: list[dict], args: argparse.Namespace, record_seconds: fl
     summary = summarize(cells, args)
     args.report.parent.mkdir(parents=True, exist_ok=True)
     report = {"suite": SUITE, "tasks": args.tasks, "demos_per_task": args.demos, "steps": args.steps,
-              "validate": args.validate, "first_seed": args.first_seed if args.validate else None,
+              "checkpoint": args.checkpoint, "validate": args.validate, "first_seed": args.first_seed if args.validate else None,
               "episodes_per_task": args.episodes,
               "record_seconds": record_seconds, "published": PUBLISHED, "summary": summary,
               "cells": [{"row": c["row"], "seed": c["seed"], "train_seconds": c["train_seconds"],
@@ -441,7 +468,7 @@ def earlier_record_seconds(report: Path) -> float:
 
 def _finished(args: argparse.Namespace, row: str, seed: int) -> bool:
     folder = cell_folder(args, row, seed)
-    name = f"validation_{args.first_seed}_{args.steps:06d}" if args.validate else "eval"
+    name = eval_folder_name(args, args.steps)
     return all((folder / name / task / "eval_info.json").is_file() for task in args.tasks)
 
 
