@@ -89,3 +89,30 @@ def test_bad_inputs_are_refused_by_name(tiny_run, tmp_path):
     # the default: too few checkpoints in the run's tail, with the flag that saves more
     assert main([str(other)]) == 2
     assert main([str(tmp_path / "missing")]) == 2
+
+
+def test_libero_benchmark_evaluates_the_tail_average_it_writes_once(tiny_run, tmp_path):
+    """benchmarks.libero --checkpoint tail_average: the policy it evaluates is the mean of the run's last 40 %, in
+    the folder checkpoint_average writes, reused (not rewritten) when the benchmark resumes."""
+    import shutil
+
+    from benchmarks import libero
+
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    for s in saved_steps(tiny_run):
+        shutil.copytree(tiny_run / "checkpoints" / f"{s:06d}", run / "checkpoints" / f"{s:06d}")
+    folder = libero.tail_average(run)
+    assert folder == run / "checkpoints" / "average_000004-000006" / "pretrained_model"
+    expected = load_file(average(run, [4, 6], tmp_path / "expected") / "model.safetensors")
+    got = load_file(folder / "model.safetensors")
+    assert got.keys() == expected.keys() and all(torch.equal(got[k], expected[k]) for k in got)
+    written = (folder / "model.safetensors").stat().st_mtime_ns
+    assert libero.tail_average(run) == folder and (folder / "model.safetensors").stat().st_mtime_ns == written
+
+    args = libero.parse_args(["--demos", "1", "--steps", "6000", "--checkpoint", "tail_average", "--validate"])
+    assert libero.eval_folder_name(args, 6000) == "validation_1000_006000_tail_average"
+    assert libero.eval_folder_name(libero.parse_args(["--demos", "1"]), 6000) == "eval"
+    for bad in (["--steps", "6005"], ["--checkpoint-steps", "3000"]):
+        with pytest.raises(SystemExit):
+            libero.parse_args(["--demos", "1", "--checkpoint", "tail_average", *bad])
