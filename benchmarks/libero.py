@@ -268,6 +268,8 @@ def summarize(cells: list[dict], args: argparse.Namespace) -> dict:
         summary["paired_rows"] = others
     if args.baseline is not None:
         summary["against_baseline"] = against_baseline(cells, args.baseline)
+        if pooled := against_baseline_pooled(cells, args.baseline):
+            summary["against_baseline_pooled"] = pooled
     return summary
 
 
@@ -306,13 +308,12 @@ def successes(per_task: dict[str, list[dict]], tasks: list[str]) -> tuple[list[t
     return [episode_key(e) for e in episodes], [float(e["success"]) for e in episodes]
 
 
-def against_baseline(cells: list[dict], baseline: Path) -> list[dict]:
-    """Each cell of this run minus the cell of the same row, seed and step in a committed report (`--baseline`),
-    episodes paired by task and initial state: per task and over all tasks (points, 95% bootstrap interval).
-    The baseline's cell is read on this run's tasks (a partial run pairs on the tasks it has). Cells the baseline
-    lacks are skipped; a task it lacks, or the same cell evaluated on other episodes, is an error."""
+def baseline_matches(cells: list[dict], baseline: Path) -> list[tuple[dict, str, dict, dict, list[str]]]:
+    """(cell, step, its result, the baseline's result on its tasks, the tasks) for each cell of this run that a
+    committed report (`--baseline`) has at the same row, seed and step. The baseline's cell is read on this run's
+    tasks (a partial run pairs on the tasks it has). Cells the baseline lacks are skipped; a task it lacks, or the
+    same cell evaluated on other episodes, is an error."""
     old = {(c["row"], c["seed"]): c for c in json.loads(baseline.read_text())["cells"]}
-    rng = np.random.default_rng(0)
     out = []
     for c in cells:
         for step, res in c["steps"].items():
@@ -329,12 +330,42 @@ def against_baseline(cells: list[dict], baseline: Path) -> list[dict]:
             if new_keys != old_keys:
                 raise ValueError(f"{baseline}: {c['row']} seed {c['seed']} step {step} was evaluated on other "
                                  "episodes than this run (tasks and initial states differ): nothing to pair")
+            out.append((c, str(step), res, base, tasks))
+    return out
 
-            def diff(of_tasks: list[str]) -> dict:
-                return paired_difference(np.array([successes(res["per_task"], of_tasks)[1]]),
-                                         np.array([successes(base["per_task"], of_tasks)[1]]), rng)
-            out.append({"row": c["row"], "seed": c["seed"], "step": str(step), "baseline": str(baseline),
-                        "all": diff(tasks), "tasks": {t: diff([t]) for t in tasks}})
+
+def against_baseline(cells: list[dict], baseline: Path) -> list[dict]:
+    """Each cell of this run minus its cell in `baseline` (`baseline_matches`), episodes paired by task and initial
+    state: per task and over all tasks (points, 95% bootstrap interval)."""
+    rng = np.random.default_rng(0)
+    out = []
+    for c, step, res, base, tasks in baseline_matches(cells, baseline):
+        def diff(of_tasks: list[str]) -> dict:
+            return paired_difference(np.array([successes(res["per_task"], of_tasks)[1]]),
+                                     np.array([successes(base["per_task"], of_tasks)[1]]), rng)
+        out.append({"row": c["row"], "seed": c["seed"], "step": step, "baseline": str(baseline),
+                    "all": diff(tasks), "tasks": {t: diff([t]) for t in tasks}})
+    return out
+
+
+def against_baseline_pooled(cells: list[dict], baseline: Path) -> list[dict]:
+    """Per row and step with two or more seeds in both runs: this run minus `baseline` over those seeds together
+    (seeds resampled, then their paired episodes), per task and over all tasks."""
+    groups: dict[tuple[str, str], list] = {}
+    for match in baseline_matches(cells, baseline):
+        groups.setdefault((match[0]["row"], match[1]), []).append(match)
+    rng = np.random.default_rng(0)
+    out = []
+    for (row, step), matches in groups.items():
+        tasks = sorted(set.intersection(*(set(m[4]) for m in matches)))
+        if len(matches) < 2:
+            continue
+
+        def diff(of_tasks: list[str]) -> dict:
+            return paired_difference(np.array([successes(m[2]["per_task"], of_tasks)[1] for m in matches]),
+                                     np.array([successes(m[3]["per_task"], of_tasks)[1] for m in matches]), rng)
+        out.append({"row": row, "seeds": sorted(m[0]["seed"] for m in matches), "step": step,
+                    "baseline": str(baseline), "all": diff(tasks), "tasks": {t: diff([t]) for t in tasks}})
     return out
 
 
@@ -373,8 +404,9 @@ def markdown(summary: dict, args: argparse.Namespace) -> str:
             lo, hi = d["ci95"]
             lines.append(f"| all tasks, seed {seed} alone | {d['mean_points']:+.1f} [{lo:+.1f}, {hi:+.1f}] |")
         lines.append("")
-    for b in summary.get("against_baseline", []):
-        lines += [f"## {ROW_LABELS[b['row']]} seed {b['seed']} step {b['step']}: this run - "
+    for b in summary.get("against_baseline", []) + summary.get("against_baseline_pooled", []):
+        seeds = f"seed {b['seed']}" if "seed" in b else f"seeds {b['seeds']} together"
+        lines += [f"## {ROW_LABELS[b['row']]} {seeds} step {b['step']}: this run - "
                   f"{b['baseline']} (the same row, seed and step, the same episodes)", "",
                   "| task | points [95% bootstrap] |", "|---|---|"]
         for task, d in list(b["tasks"].items()) + [("**all tasks**", b["all"])]:

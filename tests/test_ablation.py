@@ -255,6 +255,15 @@ def test_libero_against_baseline_pairs_a_cell_with_its_earlier_recording(tmp_pat
     assert list(b["tasks"]) == ["b"] and b["all"]["mean_points"] == 25.0
     with pytest.raises(ValueError, match=r"no episodes of \['c'\]"):
         libero.against_baseline([cell(set(), [0, 1, 2, 3], tasks=("a", "c"))], old)
+    # two seeds in both runs: also read together; seed 1001 gains b's four states, seed 1000 the two above
+    old = report([cell({("a", 0)}, [0, 1, 2, 3]), cell(set(), [0, 1, 2, 3], seed=1001)])
+    new = [cell({("a", 0), ("b", 0), ("b", 1)}, [3, 1, 2, 0]),
+           cell({("b", i) for i in range(4)}, [0, 1, 2, 3], seed=1001)]
+    assert libero.against_baseline_pooled(new[:1], old) == []  # one seed: nothing to pool
+    [b] = libero.against_baseline_pooled(new, old)
+    assert (b["row"], b["seeds"], b["step"]) == ("masked", [1000, 1001], "6000")
+    assert b["tasks"]["b"]["mean_points"] == 75.0 and b["all"]["mean_points"] == 37.5
+    assert b["all"]["per_seed_points"] == pytest.approx([25.0, 50.0])
     # a report rewritten with --report-only keeps the recording time the run that recorded wrote
     (tmp_path / "run.json").write_text(json.dumps({"record_seconds": 2159.0}))
     assert libero.earlier_record_seconds(tmp_path / "run") == 2159.0
