@@ -16,7 +16,8 @@ initial states, and set the published figures beside them.
    steps, LIBERO's own success, 300 control steps), each episode logged (control steps, the step of its success);
    with `--validate`, on fresh placements from `--first-seed` instead (never the fixed states: the validation
    measure designs are chosen on), into another folder and report; with `--checkpoint tail_average`, each
-   training's tail average (`lerobot_peract3d.checkpoint_average`) instead of its last checkpoint;
+   training's tail average (`lerobot_peract3d.checkpoint_average`) instead of its last checkpoint; with
+   `--policy-field KEY=VALUE`, decoded with one of `select_action`'s fields changed (e.g. `inference_shifts=1`);
 4. writes the report (`--report` .json / .md / .png): success per task and row with Wilson 95% intervals, each
    seed and their mean, the control steps used, successes after the limit (failures in the headline figure),
    training and evaluation time, and the published LIBERO-Goal figures beside them; with `--baseline`, each cell
@@ -87,6 +88,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                     help="which policy of a training to evaluate: its last checkpoint, or the tail average "
                          "(lerobot_peract3d.checkpoint_average of the last 40 %% of its steps; the training then "
                          "saves a checkpoint every tenth of its steps)")
+    ap.add_argument("--policy-field", action="append", default=[], metavar="KEY=VALUE",
+                    help="evaluate with one of select_action's decoding fields of the checkpoint changed (lerobot-eval's "
+                         "--policy.KEY=VALUE), e.g. inference_shifts=1; its episodes go to their own folder")
     ap.add_argument("--tasks", nargs="+", default=None,
                     help="evaluate and report only these tasks of the suite (default: all ten; fewer: a partial "
                          "report, e.g. the task whose demos changed first)")
@@ -116,6 +120,16 @@ def parse_args(argv=None) -> argparse.Namespace:
     if args.checkpoint == "tail_average" and (args.steps % 10 or args.checkpoint_steps):
         ap.error(f"--checkpoint tail_average saves every tenth of --steps ({args.steps}, a multiple of 10) and "
                  "evaluates their tail average only: --checkpoint-steps does not apply")
+    if args.policy_field:
+        from benchmarks.keyframe_errors import with_inference_fields
+        from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
+
+        try:
+            args.policy_fields = with_inference_fields(PerAct3DConfig(), args.policy_field)
+        except SystemExit as err:
+            ap.error(str(err))
+    else:
+        args.policy_fields = {}
     if args.validate and not VALIDATION_SEED <= args.first_seed < schema.EVAL_SEED_OFFSET:
         ap.error(f"--first-seed {args.first_seed}: validation placements are seeds in [{VALIDATION_SEED}, "
                  f"{schema.EVAL_SEED_OFFSET})")
@@ -196,6 +210,7 @@ def evaluate_task(args: argparse.Namespace, checkpoint: Path, task: str, out: Pa
             shutil.rmtree(out)  # a cut-off evaluation: its episode log would count twice
         cmd = eval_command(checkpoint, ["--env.type=libero_rgbd", f"--env.task={task}", f"--env.episode_log={log}"],
                            args.episodes, out)
+        cmd += [f"--policy.{k}={v}" for k, v in args.policy_fields.items()]
         if args.validate:
             cmd += ["--env.init_states=false", "--env.seed_offset=0", f"--seed={args.first_seed}"]
         with slots:
@@ -223,6 +238,7 @@ def cell(args: argparse.Namespace, row: str, seed: int, slots: threading.Semapho
 
 def eval_folder_name(args: argparse.Namespace, step: int) -> str:
     name = f"validation_{args.first_seed}_{step:06d}" if args.validate else "eval"
+    name += "".join(f"_{k}{v}" for k, v in args.policy_fields.items())
     return name + ("_tail_average" if args.checkpoint == "tail_average" else "")
 
 
@@ -375,6 +391,8 @@ def markdown(summary: dict, args: argparse.Namespace) -> str:
     partial = "" if args.all_tasks else f", {len(args.tasks)} of the suite's ten tasks (a partial report)"
     policy = (", each training's tail average (its checkpoints of the last 40 % of the steps)"
               if args.checkpoint == "tail_average" else "")
+    if args.policy_fields:
+        policy += ", decoded with " + ", ".join(f"{k}={v}" for k, v in args.policy_fields.items())
     lines = [f"# LIBERO-Goal, {args.demos} scripted demos a task, {args.steps} steps{policy}, {protocol}{partial}", ""]
     for row, by_step in summary["rows"].items():
         for step, entry in by_step.items():
@@ -450,7 +468,7 @@ def write_report(cells: list[dict], args: argparse.Namespace, record_seconds: fl
     summary = summarize(cells, args)
     args.report.parent.mkdir(parents=True, exist_ok=True)
     report = {"suite": SUITE, "tasks": args.tasks, "demos_per_task": args.demos, "steps": args.steps,
-              "checkpoint": args.checkpoint, "validate": args.validate, "first_seed": args.first_seed if args.validate else None,
+              "checkpoint": args.checkpoint, "policy_fields": args.policy_fields, "validate": args.validate, "first_seed": args.first_seed if args.validate else None,
               "episodes_per_task": args.episodes,
               "record_seconds": record_seconds, "published": PUBLISHED, "summary": summary,
               "cells": [{"row": c["row"], "seed": c["seed"], "train_seconds": c["train_seconds"],
