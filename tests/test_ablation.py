@@ -221,6 +221,19 @@ def test_libero_pretrained_row_needs_its_checkpoint(tmp_path, capsys):
     assert "open_the_fridge" in capsys.readouterr().err
 
 
+def test_libero_policy_field_is_a_checked_decoding_change_with_its_own_episodes(capsys):
+    from benchmarks import libero
+
+    args = libero.parse_args(["--demos", "1", "--validate", "--policy-field", "inference_shifts=1"])
+    assert args.policy_fields == {"inference_shifts": 1}
+    assert libero.eval_folder_name(args, 6000) == "validation_1000_006000_inference_shifts1"
+    assert libero.parse_args(["--demos", "1"]).policy_fields == {}
+    for bad, named in (("voxel_size=20", "voxel_size"), ("inference_shifts=2", "one of (1, 3, 5)")):
+        with pytest.raises(SystemExit):
+            libero.parse_args(["--demos", "1", "--policy-field", bad])
+        assert named in capsys.readouterr().err
+
+
 def test_libero_against_baseline_pairs_a_cell_with_its_earlier_recording(tmp_path):
     import json
 
