@@ -13,6 +13,7 @@ import contextlib
 import json
 import math
 import os
+import shutil
 import subprocess
 import sys
 import threading
@@ -43,20 +44,41 @@ SECOND_VALIDATION_DATA = Path("data/validation2_keyframes")  # 20 more, for choi
 SECOND_VALIDATION_SEED = VALIDATION_SEED + VALIDATION_DEMOS
 
 
-def record_demos(root: Path, repo_id: str, seed: int, episodes: int, drawer: str = "random",
-                 frames: str = "keyframes", log: Path | None = None) -> None:
-    """`conversion.record` of `episodes` open_drawer demos from `seed`, with PerAct's replay frames, unless the
-    dataset is there."""
+def record_once(root: Path, cmd: list[str], log: Path | None = None, threads: int | None = None) -> bool:
+    """Run a recording or import command (`cmd`, its `--root` added here) unless `root` holds a dataset; whether it
+    ran. It writes into `<root>.recording` beside root, renamed to root only once the command has finished, so a
+    recording cut off part-way is never taken for the finished dataset: the next call starts it again."""
     if (root / "meta" / "info.json").is_file():
-        return
-    cmd = [sys.executable, "-m", "conversion.record", "--repo-id", repo_id, "--root", str(root), "--episodes",
-           str(episodes), "--condition", "open_drawer", "--drawer", drawer, "--seed", str(seed),
-           "--frames", frames, "--every", str(DEMO_AUGMENTATION_EVERY)]
+        return False
+    from conversion.write_path import staging_dir
+
+    partial = root.with_name(root.name + ".recording")
+    leftovers = (partial, staging_dir(partial), partial.absolute().parent / f".{partial.name}.lock")
+    for leftover in leftovers:
+        if leftover.is_dir():
+            shutil.rmtree(leftover)
+        elif leftover.exists():
+            leftover.unlink()
+    cmd = [*cmd, "--root", str(partial)]
     if log is None:
         print("$ " + " ".join(cmd), flush=True)
         subprocess.run(cmd, check=True)
     else:
-        run(cmd, log)
+        run(cmd, log, threads=threads)
+    if not (partial / "meta" / "info.json").is_file():
+        raise RuntimeError(f"{' '.join(cmd)} finished without writing a dataset at {partial}")
+    partial.rename(root)
+    leftovers[-1].unlink(missing_ok=True)  # the writer's lock file, of a folder that no longer exists
+    return True
+
+
+def record_demos(root: Path, repo_id: str, seed: int, episodes: int, drawer: str = "random",
+                 frames: str = "keyframes", log: Path | None = None) -> None:
+    """`conversion.record` of `episodes` open_drawer demos from `seed`, with PerAct's replay frames, unless the
+    dataset is there."""
+    record_once(root, [sys.executable, "-m", "conversion.record", "--repo-id", repo_id, "--episodes", str(episodes),
+                       "--condition", "open_drawer", "--drawer", drawer, "--seed", str(seed), "--frames", frames,
+                       "--every", str(DEMO_AUGMENTATION_EVERY)], log)
 
 
 def train_command(config: str | Path, data: Path, output_dir: Path, steps: int, *, repo_id: str = REPO_ID,

@@ -41,7 +41,8 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.common import (
-    ROW_NAMES, check_trained_with, eval_command, paired_difference, run, train_command, training_recipe, wilson,
+    ROW_NAMES, check_trained_with, eval_command, paired_difference, record_once, run, train_command, training_recipe,
+    wilson,
 )
 from lerobot_peract3d import schema
 
@@ -146,13 +147,12 @@ def recipe_demos(data: Path) -> int:
 
 def record(args: argparse.Namespace) -> float:
     """The training demos, unless recorded; returns the seconds it took (0 when reused)."""
-    if (args.data / "meta" / "info.json").is_file():
-        return 0.0
     start = time.perf_counter()
-    run([sys.executable, "-m", "conversion.record", "--world", "libero", "--suite", SUITE, "--task", "all",
-         "--repo-id", REPO_ID, "--root", str(args.data), "--episodes", str(args.demos), "--seed", str(DEMO_SEED),
-         "--frames", "keyframes", "--every", "10"], args.out / f"record_{args.demos}demos.log", threads=1)
-    return time.perf_counter() - start
+    ran = record_once(args.data, [sys.executable, "-m", "conversion.record", "--world", "libero", "--suite", SUITE,
+                                  "--task", "all", "--repo-id", REPO_ID, "--episodes", str(args.demos), "--seed",
+                                  str(DEMO_SEED), "--frames", "keyframes", "--every", "10"],
+                      args.out / f"record_{args.demos}demos.log", threads=1)
+    return time.perf_counter() - start if ran else 0.0
 
 
 def cell_folder(args: argparse.Namespace, row: str, seed: int) -> Path:

@@ -32,7 +32,7 @@ import numpy as np
 from benchmarks.ablation import SETTINGS, recipe_mismatch
 from benchmarks.common import (
     REPO_ID, ROW_NAMES, TRAIN_SEED, VALIDATION_DATA, VALIDATION_DEMOS, VALIDATION_SEED, evaluate, paired_difference,
-    record_demos, run, train_command, verdict,
+    record_demos, record_once, run, train_command, verdict,
 )
 from lerobot_peract3d.schema import CONDITIONS
 
@@ -53,11 +53,10 @@ def unlabeled_data(args: argparse.Namespace) -> Path:
 def record_unlabeled(args: argparse.Namespace) -> Path:
     """The pretraining frames: --placements placements of the training appearance, --poses arm poses each."""
     root = unlabeled_data(args)
-    if not (root / "meta" / "info.json").is_file():
-        run([sys.executable, "-m", "conversion.record", "--world", "drawer", "--unlabeled", "--poses", str(args.poses),
-             "--condition", "open_drawer", "--drawer", "random", "--repo-id", UNLABELED_REPO, "--root", str(root),
-             "--episodes", str(args.placements), "--seed", str(args.first_placement)],
-            args.out / "record_unlabeled.log", threads=1)
+    record_once(root, [sys.executable, "-m", "conversion.record", "--world", "drawer", "--unlabeled", "--poses",
+                       str(args.poses), "--condition", "open_drawer", "--drawer", "random", "--repo-id", UNLABELED_REPO,
+                       "--episodes", str(args.placements), "--seed", str(args.first_placement)],
+                args.out / "record_unlabeled.log", threads=1)
     return root
 
 

@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 
 from benchmarks import libero
-from benchmarks.common import run, train_command, verdict
+from benchmarks.common import record_once, train_command, verdict
 from benchmarks.pretraining import quality, trained
 
 PRETRAIN_CONFIG = "configs/pretrain_libero.json"
@@ -58,10 +58,9 @@ def record_frames(args: argparse.Namespace) -> dict:
         (held_out_data(), ["--suite", libero.SUITE, "--task", "all", "--episodes", "1", "--seed",
                            str(libero.VALIDATION_SEED), "--frames", "keyframes", "--every", "10", "--repo-id",
                            HELD_OUT_REPO], "record_held_out.log")]:
-        if not (root / "meta" / "info.json").is_file():
-            start = time.perf_counter()
-            run([sys.executable, "-m", "conversion.record", "--world", "libero", *cmd, "--root", str(root)],
-                args.out / log, threads=1)
+        start = time.perf_counter()
+        if record_once(root, [sys.executable, "-m", "conversion.record", "--world", "libero", *cmd], args.out / log,
+                       threads=1):
             seconds[root.name] = time.perf_counter() - start
     return seconds
 

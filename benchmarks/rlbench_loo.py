@@ -48,13 +48,12 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def import_fold(src: Path, out: Path, episodes: list[int], name: str) -> Path:
-    from benchmarks.common import run
+    from benchmarks.common import record_once
 
     root = out / "data" / name
-    if not (root / "meta" / "info.json").is_file():
-        run([sys.executable, "-m", "conversion.rlbench", "--src", str(src), "--repo-id", f"local/{name}",
-             "--root", str(root), "--episodes", *map(str, episodes), "--frames", "keyframes", "--every", "10"],
-            out / "logs" / f"import_{name}.log")
+    record_once(root, [sys.executable, "-m", "conversion.rlbench", "--src", str(src), "--repo-id", f"local/{name}",
+                       "--episodes", *map(str, episodes), "--frames", "keyframes", "--every", "10"],
+                out / "logs" / f"import_{name}.log")
     return root
 
 

@@ -1,6 +1,7 @@
 """benchmarks.ablation's statistics on made-up cells: the paired difference, its bootstrap interval and the seed
 count, and the report's tables. (The cells themselves are real trainings: python -m benchmarks.ablation.)"""
 
+import json
 import math
 from pathlib import Path
 
@@ -429,3 +430,25 @@ def test_pretraining_baselines_must_be_the_fine_tunes_recipe(tmp_path):
     path.write_text(json.dumps(report))
     with pytest.raises(RuntimeError, match=r"three_demos / .* cell of seed 1000 trained with \{'aug_color_cell_m': 0.1"):
         pretraining.baseline_cells(path, 10)
+
+
+def test_a_recording_cut_off_part_way_is_never_reused_as_the_finished_dataset(tmp_path):
+    """benchmarks.common.record_once: the command writes beside the dataset's folder, which appears only once the
+    command finished; a cut-off run's leftovers (a partial dataset, its staging) are cleared and it starts again."""
+    import sys
+
+    from conversion.write_path import staging_dir
+
+    writer = ("import pathlib, sys; root = pathlib.Path(sys.argv[-1]); (root / 'meta').mkdir(parents=True); "
+              "(root / 'meta' / 'info.json').write_text('{\"total_episodes\": %s}'); sys.exit(%s)")
+    root = tmp_path / "data" / "demos"
+    with pytest.raises(RuntimeError, match="exit 3"):  # cut off after some episodes: nothing at root
+        common.record_once(root, [sys.executable, "-c", writer % (1, 3)], tmp_path / "cut.log")
+    assert not root.exists() and (tmp_path / "data" / "demos.recording" / "meta" / "info.json").is_file()
+    staging_dir(tmp_path / "data" / "demos.recording").mkdir()
+    assert common.record_once(root, [sys.executable, "-c", writer % (10, 0)], tmp_path / "full.log")
+    assert json.loads((root / "meta" / "info.json").read_text()) == {"total_episodes": 10}
+    assert sorted(p.name for p in (tmp_path / "data").iterdir()) == ["demos"]
+    assert not common.record_once(root, [sys.executable, "-c", "raise SystemExit(1)"], tmp_path / "again.log")
+    with pytest.raises(RuntimeError, match="without writing a dataset"):
+        common.record_once(tmp_path / "other", [sys.executable, "-c", "pass"], tmp_path / "none.log")
