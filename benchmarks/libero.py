@@ -373,9 +373,9 @@ def against_baseline_pooled(cells: list[dict], baseline: Path) -> list[dict]:
     rng = np.random.default_rng(0)
     out = []
     for (row, step), matches in groups.items():
-        tasks = sorted(set.intersection(*(set(m[4]) for m in matches)))
         if len(matches) < 2:
             continue
+        tasks = sorted(set.intersection(*(set(m[4]) for m in matches)))
 
         def diff(of_tasks: list[str]) -> dict:
             return paired_difference(np.array([successes(m[2]["per_task"], of_tasks)[1] for m in matches]),
