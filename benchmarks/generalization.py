@@ -31,12 +31,15 @@ from benchmarks.common import (
     TRAIN_DATA, VALIDATION_DATA, VALIDATION_DEMOS, VALIDATION_SEED, keyframe_rows, load_policy, load_rows,
     record_demos,
 )
-from lerobot_peract3d.schema import EXPERT_KEYFRAME_NAMES
+from lerobot_peract3d.schema import DRAWERS, EXPERT_KEYFRAME_NAMES, instruction
 
 
 
-def score(policy, rows: list[dict], steps: list[int], train_targets: dict[int, np.ndarray]) -> list[dict]:
-    """Per row: errors of select_action against the row's action (the next keyframe)."""
+def score(policy, rows: list[dict], steps: list[int], train_targets: dict[tuple[str, int], np.ndarray]
+          ) -> list[dict]:
+    """Per row: errors of select_action against the row's action (the next keyframe). `train_targets` holds the
+    training positions per (task, keyframe step), since a multi-task dataset's step k is a different motion per
+    task; (None, step) pools the tasks."""
     import torch
 
     from benchmarks.keyframe_errors import step_errors
@@ -51,10 +54,10 @@ def score(policy, rows: list[dict], steps: list[int], train_targets: dict[int, n
             for r, a, k in zip(chunk, pred, steps[start:start + 8]):
                 target = r["action"].numpy()
                 e = step_errors(a, target)
-                known = train_targets.get(k)
+                known = train_targets.get((r["task"], k), train_targets.get((None, k)))
                 e["to_training_cm"] = (float(np.linalg.norm(known - a[:3], axis=-1).min() * 100)
                                        if known is not None else float("nan"))
-                e["step"], e["position"] = k, a[:3]
+                e["step"], e["task"], e["position"] = k, r["task"], a[:3]
                 out.append(e)
     policy.train()
     return out
@@ -68,35 +71,51 @@ def summarize(errors: list[dict]) -> dict:
                 "rotation_deg_median": float(np.median([e["rotation_deg"] for e in es])),
                 "gripper_accuracy": float(np.mean([e["gripper_ok"] for e in es])),
                 "to_training_cm_median": float(np.nanmedian([e["to_training_cm"] for e in es]))}
-    names = EXPERT_KEYFRAME_NAMES
+    tasks = list(dict.fromkeys(e["task"] for e in errors))
+    drawer_tasks = {instruction(d) for d in DRAWERS}
+    names = EXPERT_KEYFRAME_NAMES if set(tasks) <= drawer_tasks else ()  # other tasks' steps go by number
     per_step = {names[k] if k < len(names) else f"step{k}": stats([e for e in errors if e["step"] == k])
                 for k in sorted({e["step"] for e in errors})}
-    return {"all": stats(errors), "per_step": per_step}
+    summary = {"all": stats(errors), "per_step": per_step}
+    if len(tasks) > 1:
+        summary["per_task"] = {t: stats([e for e in errors if e["task"] == t]) for t in tasks}
+    return summary
 
 
-def scoring_sets(train_ds, val_ds) -> tuple[list[dict], list[int], list[dict], list[int], dict[int, np.ndarray]]:
-    """(training rows, training keyframe row ids, validation keyframe rows, their steps, training targets per step)."""
+def training_targets(ds, per_task: bool = True) -> dict[tuple[str | None, int], np.ndarray]:
+    """(n, 3) positions of a dataset's keyframe targets per (task, keyframe step), or with per_task=False per
+    (None, step) over all its instructions (an RLBench task's variations); read from its columns, no images
+    decoded."""
+    cols = ds.hf_dataset.select_columns(["action", "task_index"]).with_format("numpy")[:]
+    action, task_index = np.asarray(cols["action"]), np.asarray(cols["task_index"]).ravel()
+    task_of = {int(i): t for t, i in zip(ds.meta.tasks.index, ds.meta.tasks["task_index"])}
+    targets: dict[tuple[str, int], list] = {}
+    for i, k in keyframe_rows(ds):
+        targets.setdefault((task_of[int(task_index[i])] if per_task else None, k), []).append(action[i, :3])
+    return {key: np.stack(v) for key, v in targets.items()}
+
+
+def scoring_sets(train_ds, val_ds) -> tuple[list[dict], list[int], list[dict], list[int], dict[tuple[str, int], np.ndarray]]:
+    """(training rows, training keyframe row ids, validation keyframe rows, their steps, training targets per (task,
+    step))."""
     train_rows = load_rows(train_ds, list(range(len(train_ds))))
-    train_kf = keyframe_rows(train_ds)
     val_kf = keyframe_rows(val_ds)
-    val_rows = load_rows(val_ds, [i for i, _ in val_kf])
-    targets: dict[int, list] = {}
-    for i, k in train_kf:
-        targets.setdefault(k, []).append(train_rows[i]["action"][:3].numpy())
-    return (train_rows, train_kf, val_rows, [k for _, k in val_kf],
-            {k: np.stack(v) for k, v in targets.items()})
+    return (train_rows, keyframe_rows(train_ds), load_rows(val_ds, [i for i, _ in val_kf]), [k for _, k in val_kf],
+            training_targets(train_ds))
 
 
 def score_checkpoint(checkpoint: Path, out: Path | None, train_data: Path = TRAIN_DATA,
-                     policy_args: tuple[str, ...] = ()) -> dict:
+                     policy_args: tuple[str, ...] = (), validation_data: Path = VALIDATION_DATA) -> dict:
     """Validation scores of a saved policy (table1 reports which checkpoint they would pick); `train_data` is
-    the checkpoint's training set, whose targets give each prediction's distance to the nearest one."""
+    the checkpoint's training set, whose targets give each prediction's distance to the nearest one. Any world's
+    recorded demos score this way (a LIBERO policy on validation placements' demos, per task)."""
     from conversion.reader import open_dataset
 
     policy = load_policy(checkpoint, policy_args)
-    _, _, val_rows, val_steps, targets = scoring_sets(open_dataset("local/open_drawer", train_data),
-                                                      open_dataset("local/validation", VALIDATION_DATA))
-    res = summarize(score(policy, val_rows, val_steps, targets))
+    val_ds = open_dataset("local/validation", validation_data)
+    val_kf = keyframe_rows(val_ds)
+    res = summarize(score(policy, load_rows(val_ds, [i for i, _ in val_kf]), [k for _, k in val_kf],
+                          training_targets(open_dataset("local/train", train_data))))
     print(json.dumps(res["all"]))
     if out:
         out.write_text(json.dumps(res, indent=2))
@@ -220,6 +239,8 @@ def main(argv=None) -> int:
                     help="with --checkpoint: override a policy config field, e.g. inference_shifts=1 (repeatable)")
     ap.add_argument("--train-data", type=Path, default=TRAIN_DATA,
                     help="the training demos (recorded with seeds 0-9 if missing, --drawer random)")
+    ap.add_argument("--validation-data", type=Path, default=VALIDATION_DATA,
+                    help="with --checkpoint: the demos to score on (e.g. a LIBERO recording of validation placements)")
     ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     variants = {"recipe": {}}
@@ -232,7 +253,7 @@ def main(argv=None) -> int:
     if args.policy_arg and not args.checkpoint:
         ap.error("--policy-arg applies to --checkpoint scoring only; a training run takes --override")
     if args.checkpoint:
-        score_checkpoint(args.checkpoint, args.json, args.train_data, tuple(args.policy_arg))
+        score_checkpoint(args.checkpoint, args.json, args.train_data, tuple(args.policy_arg), args.validation_data)
         return 0
     if args.worker:
         args.variant_name, args.json = args.worker, str(args.out / f"{args.worker}.json")

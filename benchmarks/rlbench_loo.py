@@ -78,19 +78,16 @@ def score_fold(ckpt: Path, train_root: Path, test_root: Path) -> list[dict]:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from benchmarks.common import keyframe_rows, load_policy
-    from benchmarks.generalization import score
+    from benchmarks.generalization import score, training_targets
 
     torch.set_num_threads(1)
     policy = load_policy(ckpt)
     unit = policy.config.depth_unit
     train_ds = LeRobotDataset("local/train", root=train_root, depth_output_unit=unit)
     test_ds = LeRobotDataset("local/test", root=test_root, depth_output_unit=unit)
-    targets: dict[int, list] = {}
-    for i, k in keyframe_rows(train_ds):
-        targets.setdefault(k, []).append(train_ds[i]["action"][:3].numpy())
     rows = keyframe_rows(test_ds)
     items = [test_ds[i] for i, _ in rows]
-    errors = score(policy, items, [k for _, k in rows], {k: np.stack(v) for k, v in targets.items()})
+    errors = score(policy, items, [k for _, k in rows], training_targets(train_ds, per_task=False))
     return [{"keyframe": e["step"] + 1, "translation_cm": e["position_cm"], "rotation_deg": e["rotation_deg"],
              "gripper_ok": bool(e["gripper_ok"]), "to_training_cm": e["to_training_cm"],
              "error_xyz_cm": [round(float(x), 2) for x in (e["position"] - item["action"][:3].numpy()) * 100]}
