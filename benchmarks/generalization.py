@@ -10,9 +10,14 @@
 3. every `--eval-every` steps scores the keyframe rows of both sets, i.e. the observations evaluation sees (the
    first frame and the settled arm at each keyframe), against the next keyframe: translation error (cm),
    rotation error (deg, up to the gripper's half-turn symmetry), gripper accuracy, and the distance of each
-   predicted position to the nearest *training* target of the same keyframe step. A policy that memorizes
-   lands near training targets (small distance) far from the validation targets (large error).
+   predicted position to the nearest *training* target of the same task (instruction) and keyframe step. A
+   policy that memorizes lands near training targets (small distance) far from the validation targets (large error).
 Prints the learning curves and the final per-keyframe table of every variant, side by side; writes JSON.
+
+    python -m benchmarks.generalization --checkpoint <pretrained_model> --train-data <root> --validation-data <root>
+
+scores one saved policy on any world's recorded demos (a LIBERO policy on demos of validation placements), with a
+per-task summary for a multi-task set.
 """
 
 from __future__ import annotations
@@ -89,13 +94,14 @@ def training_targets(ds, per_task: bool = True) -> dict[tuple[str | None, int], 
     cols = ds.hf_dataset.select_columns(["action", "task_index"]).with_format("numpy")[:]
     action, task_index = np.asarray(cols["action"]), np.asarray(cols["task_index"]).ravel()
     task_of = {int(i): t for t, i in zip(ds.meta.tasks.index, ds.meta.tasks["task_index"])}
-    targets: dict[tuple[str, int], list] = {}
+    targets: dict[tuple[str | None, int], list] = {}
     for i, k in keyframe_rows(ds):
         targets.setdefault((task_of[int(task_index[i])] if per_task else None, k), []).append(action[i, :3])
     return {key: np.stack(v) for key, v in targets.items()}
 
 
-def scoring_sets(train_ds, val_ds) -> tuple[list[dict], list[int], list[dict], list[int], dict[tuple[str, int], np.ndarray]]:
+def scoring_sets(train_ds, val_ds
+                 ) -> tuple[list[dict], list[int], list[dict], list[int], dict[tuple[str, int], np.ndarray]]:
     """(training rows, training keyframe row ids, validation keyframe rows, their steps, training targets per (task,
     step))."""
     train_rows = load_rows(train_ds, list(range(len(train_ds))))
