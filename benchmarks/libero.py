@@ -92,6 +92,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--policy-field", action="append", default=[], metavar="KEY=VALUE",
                     help="evaluate with one of select_action's decoding fields of the checkpoint changed (lerobot-eval's "
                          "--policy.KEY=VALUE), e.g. inference_shifts=1; its episodes go to their own folder")
+    ap.add_argument("--train-field", action="append", default=[], metavar="KEY=VALUE",
+                    help="train every row with one policy field changed (lerobot-train's --policy.KEY=VALUE), e.g. "
+                         "mask_scope=reconstruction; its cells go to their own folders")
     ap.add_argument("--tasks", nargs="+", default=None,
                     help="evaluate and report only these tasks of the suite (default: all ten; fewer: a partial "
                          "report, e.g. the task whose demos changed first)")
@@ -131,10 +134,53 @@ def parse_args(argv=None) -> argparse.Namespace:
             ap.error(str(err))
     else:
         args.policy_fields = {}
+    try:
+        args.train_fields = training_fields(args.train_field)
+    except ValueError as err:
+        ap.error(str(err))
     if args.validate and not VALIDATION_SEED <= args.first_seed < schema.EVAL_SEED_OFFSET:
         ap.error(f"--first-seed {args.first_seed}: validation placements are seeds in [{VALIDATION_SEED}, "
                  f"{schema.EVAL_SEED_OFFSET})")
     return args
+
+
+SET_BY_ROWS = ("reconstruction", "objective", "scheduler_decay_steps")  # what each row and --steps set themselves
+
+
+def training_fields(assignments: list[str]) -> dict:
+    """`KEY=VALUE` policy fields to train with, typed as PerAct3DConfig's defaults and checked by its own
+    validation; decoding fields (--policy-field) and the fields the rows set are refused by name."""
+    import dataclasses
+
+    from benchmarks.keyframe_errors import INFERENCE_FIELDS
+    from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
+
+    default = PerAct3DConfig()
+    scalar = {f.name for f in dataclasses.fields(default)
+              if isinstance(getattr(default, f.name), (bool, int, float, str))}
+    fields = {}
+    for assignment in assignments:
+        key, sep, value = assignment.partition("=")
+        if not sep or key not in scalar or key in INFERENCE_FIELDS or key in SET_BY_ROWS:
+            why = ("a decoding field: use --policy-field" if key in INFERENCE_FIELDS else
+                   "set by --rows and --steps" if key in SET_BY_ROWS else "not a scalar field of PerAct3DConfig")
+            raise ValueError(f"--train-field {assignment!r}: {why}")
+        kind = type(getattr(default, key))
+        if kind is bool:
+            if value.lower() not in ("true", "false"):
+                raise ValueError(f"--train-field {assignment!r}: {key} is true or false")
+            typed = value.lower() == "true"
+        else:
+            try:
+                typed = kind(value)
+            except ValueError:
+                raise ValueError(f"--train-field {assignment!r}: {key} must be of type {kind.__name__}") from None
+        try:
+            dataclasses.replace(default, **{key: typed})  # the config's own checks (choices, ranges)
+        except ValueError as err:
+            raise ValueError(f"--train-field {assignment!r}: {err}") from None
+        fields[key] = typed
+    return fields
 
 
 def recipe_demos(data: Path) -> int:
@@ -156,7 +202,16 @@ def record(args: argparse.Namespace) -> float:
 
 
 def cell_folder(args: argparse.Namespace, row: str, seed: int) -> Path:
-    return args.out / f"{args.demos}demos_{args.steps}steps" / row / f"seed{seed}"
+    trained_with = "".join(f"_{k}{v}" for k, v in args.train_fields.items())
+    return args.out / f"{args.demos}demos_{args.steps}steps" / f"{row}{trained_with}" / f"seed{seed}"
+
+
+def training_policy_args(args: argparse.Namespace, row: str) -> list[str]:
+    """The row's policy fields for lerobot-train (as --policy.KEY=VALUE), then --train-field's."""
+    policy_args = [f"reconstruction={ROW_MODES[row]}", f"scheduler_decay_steps={args.steps}"]
+    if row == "pretrained":  # LeRobot's fine-tuning: every weight from the checkpoint, optimizer and schedule fresh
+        policy_args.append("objective=policy")
+    return policy_args + [f"{k}={str(v).lower() if isinstance(v, bool) else v}" for k, v in args.train_fields.items()]
 
 
 def train(args: argparse.Namespace, row: str, seed: int, slots: threading.Semaphore) -> dict:
@@ -164,11 +219,8 @@ def train(args: argparse.Namespace, row: str, seed: int, slots: threading.Semaph
     folder = cell_folder(args, row, seed)
     train_dir = folder / "train"
     last = train_dir / "checkpoints" / f"{args.steps:06d}"
-    policy_args = [f"reconstruction={ROW_MODES[row]}", f"scheduler_decay_steps={args.steps}"]
-    extra = []
-    if row == "pretrained":  # LeRobot's fine-tuning: every weight from the checkpoint, optimizer and schedule fresh
-        policy_args.append("objective=policy")
-        extra = [f"--policy.path={args.pretrained}"]
+    policy_args = training_policy_args(args, row)
+    extra = [f"--policy.path={args.pretrained}"] if row == "pretrained" else []
     seconds_file = folder / "train_seconds.json"
     if not last.is_dir():
         if train_dir.exists():
@@ -391,6 +443,8 @@ def markdown(summary: dict, args: argparse.Namespace) -> str:
     partial = "" if args.all_tasks else f", {len(args.tasks)} of the suite's ten tasks (a partial report)"
     policy = (", each training's tail average (its checkpoints of the last 40 % of the steps)"
               if args.checkpoint == "tail_average" else "")
+    if args.train_fields:
+        policy += ", trained with " + ", ".join(f"{k}={v}" for k, v in args.train_fields.items())
     if args.policy_fields:
         policy += ", decoded with " + ", ".join(f"{k}={v}" for k, v in args.policy_fields.items())
     lines = [f"# LIBERO-Goal, {args.demos} scripted demos a task, {args.steps} steps{policy}, {protocol}{partial}", ""]

@@ -235,6 +235,26 @@ def test_libero_policy_field_is_a_checked_decoding_change_with_its_own_episodes(
         assert named in capsys.readouterr().err
 
 
+def test_libero_train_field_trains_every_row_with_it_in_its_own_cells(capsys):
+    from benchmarks import libero
+
+    args = libero.parse_args(["--demos", "1", "--validate", "--train-field", "mask_scope=reconstruction",
+                              "--train-field", "augment=false"])
+    assert args.train_fields == {"mask_scope": "reconstruction", "augment": False}
+    assert libero.training_policy_args(args, "masked") == [
+        "reconstruction=masked", "scheduler_decay_steps=6000", "mask_scope=reconstruction", "augment=false"]
+    assert libero.cell_folder(args, "masked", 1000).parent.name == "masked_mask_scopereconstruction_augmentFalse"
+    plain = libero.parse_args(["--demos", "1"])
+    assert plain.train_fields == {} and libero.cell_folder(plain, "PerAct", 1001).parent.name == "PerAct"
+    assert libero.training_policy_args(plain, "pretrained")[-1] == "objective=policy"
+    for bad, named in (("mask_scope=hidden", "mask_scope must be one of"), ("inference_shifts=1", "--policy-field"),
+                       ("reconstruction=none", "set by --rows"), ("scene_bounds=0", "not a scalar field"),
+                       ("mask_ratio=most", "of type float"), ("augment=yes", "true or false")):
+        with pytest.raises(SystemExit):
+            libero.parse_args(["--demos", "1", "--train-field", bad])
+        assert named in capsys.readouterr().err
+
+
 def test_libero_against_baseline_pairs_a_cell_with_its_earlier_recording(tmp_path):
     import json
 
