@@ -10,6 +10,7 @@ Designs are chosen on the validation seeds; evaluation seeds only report.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import math
 import os
@@ -278,6 +279,38 @@ def keyframe_rows(ds) -> list[tuple[int, int]]:
             step[ep[i]] = step.get(ep[i], -1) + 1
             out.append((i, step[ep[i]]))
     return out
+
+
+INFERENCE_FIELDS = ("inference_shifts", "translation_window_cm", "inference_patches")  # read at select_action
+
+
+def config_fields(config, assignments, flag: str, allowed, refused: dict[str, str] | None = None) -> dict:
+    """`KEY=VALUE` fields of a policy config, typed as `config`'s values and checked by the config's own validation
+    (ranges, choices), so a bad one stops a run before anything trains or evaluates. `refused`: why a known key is
+    not `allowed` here (a decoding field, a field the rows set)."""
+    refused = refused or {}
+    fields = {}
+    for assignment in assignments:
+        key, sep, value = assignment.partition("=")
+        if not sep or key not in allowed:
+            raise ValueError(f"{flag} {assignment!r}: " + (refused.get(key) if sep and key in refused else
+                                                           f"give KEY=VALUE with KEY one of {tuple(allowed)}"))
+        kind = type(getattr(config, key))
+        if kind is bool:
+            if value.lower() not in ("true", "false"):
+                raise ValueError(f"{flag} {assignment!r}: {key} is true or false")
+            typed = value.lower() == "true"
+        else:
+            try:
+                typed = kind(value)
+            except ValueError:
+                raise ValueError(f"{flag} {assignment!r}: {key} must be of type {kind.__name__}") from None
+        try:
+            dataclasses.replace(config, **{key: typed})
+        except ValueError as err:
+            raise ValueError(f"{flag} {assignment!r}: {err}") from None
+        fields[key] = typed
+    return fields
 
 
 def load_rows(ds, indices: list[int]) -> list[dict]:

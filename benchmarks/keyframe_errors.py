@@ -28,7 +28,6 @@ lerobot-eval's `--policy.KEY=VALUE` would), e.g. `translation_window_cm=0` (the 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 from collections import Counter
 from collections.abc import Sequence
@@ -38,10 +37,10 @@ import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
 
+from benchmarks.common import INFERENCE_FIELDS, config_fields
 from lerobot_peract3d import schema
 from lerobot_peract3d.gripper_symmetry import nearest_mirror
 
-INFERENCE_FIELDS = ("inference_shifts", "translation_window_cm", "inference_patches")  # read at select_action
 POSITION_TOLERANCE_CM = 2.0
 ROTATION_TOLERANCE_DEG = 10.0
 
@@ -135,25 +134,6 @@ def libero_groups(args):
         yield name, env, lambda episode, name=name: EXPERTS[name]
 
 
-def with_inference_fields(config, assignments: Sequence[str]) -> dict:
-    """Set `KEY=VALUE` decoding fields on a loaded policy's config, typed as its defaults are; the fields set. A
-    field the network was trained with (voxel_size, ...) would make the checkpoint another policy: refused."""
-    set_fields = {}
-    for assignment in assignments:
-        key, sep, value = assignment.partition("=")
-        if not sep or key not in INFERENCE_FIELDS:
-            raise SystemExit(f"--policy-field {assignment!r}: give KEY=VALUE with KEY one of {INFERENCE_FIELDS}")
-        kind = type(getattr(config, key))
-        try:
-            typed = kind(value)
-            dataclasses.replace(config, **{key: typed})  # the config's own checks of the value (ranges, choices)
-        except ValueError as err:
-            raise SystemExit(f"--policy-field {assignment!r}: {err}") from None
-        setattr(config, key, typed)
-        set_fields[key] = typed
-    return set_fields
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.keyframe_errors", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -188,7 +168,12 @@ def main(argv=None) -> int:
 
     policy = PerAct3DPolicy.from_pretrained(args.checkpoint)
     policy.eval()
-    for key, value in with_inference_fields(policy.config, args.policy_field).items():
+    try:
+        decoding = config_fields(policy.config, args.policy_field, "--policy-field", INFERENCE_FIELDS)
+    except ValueError as err:
+        ap.error(str(err))
+    for key, value in decoding.items():
+        setattr(policy.config, key, value)
         print(f"{key} = {value} (--policy-field)")
     pre, post = make_pre_post_processors(policy.config, pretrained_path=str(args.checkpoint))
     env_pre, _ = rgbd_env_processors()  # what lerobot-eval runs before the policy's processors, in every world

@@ -41,8 +41,8 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.common import (
-    ROW_NAMES, check_trained_with, eval_command, paired_difference, record_once, run, train_command, training_recipe,
-    wilson,
+    INFERENCE_FIELDS, ROW_NAMES, check_trained_with, config_fields, eval_command, paired_difference, record_once, run,
+    train_command, training_recipe, wilson,
 )
 from lerobot_peract3d import schema
 
@@ -124,17 +124,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     if args.checkpoint == "tail_average" and (args.steps % 10 or args.checkpoint_steps):
         ap.error(f"--checkpoint tail_average saves every tenth of --steps ({args.steps}, a multiple of 10) and "
                  "evaluates their tail average only: --checkpoint-steps does not apply")
-    if args.policy_field:
-        from benchmarks.keyframe_errors import with_inference_fields
-        from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
+    from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
 
-        try:
-            args.policy_fields = with_inference_fields(PerAct3DConfig(), args.policy_field)
-        except SystemExit as err:
-            ap.error(str(err))
-    else:
-        args.policy_fields = {}
     try:
+        args.policy_fields = config_fields(PerAct3DConfig(), args.policy_field, "--policy-field", INFERENCE_FIELDS)
         args.train_fields = training_fields(args.train_field)
     except ValueError as err:
         ap.error(str(err))
@@ -148,39 +141,19 @@ SET_BY_ROWS = ("reconstruction", "objective", "scheduler_decay_steps")  # what e
 
 
 def training_fields(assignments: list[str]) -> dict:
-    """`KEY=VALUE` policy fields to train with, typed as PerAct3DConfig's defaults and checked by its own
-    validation; decoding fields (--policy-field) and the fields the rows set are refused by name."""
+    """`KEY=VALUE` policy fields to train every row with; decoding fields (--policy-field) and the fields the rows
+    set are refused by name."""
     import dataclasses
 
-    from benchmarks.keyframe_errors import INFERENCE_FIELDS
     from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
 
     default = PerAct3DConfig()
-    scalar = {f.name for f in dataclasses.fields(default)
-              if isinstance(getattr(default, f.name), (bool, int, float, str))}
-    fields = {}
-    for assignment in assignments:
-        key, sep, value = assignment.partition("=")
-        if not sep or key not in scalar or key in INFERENCE_FIELDS or key in SET_BY_ROWS:
-            why = ("a decoding field: use --policy-field" if key in INFERENCE_FIELDS else
-                   "set by --rows and --steps" if key in SET_BY_ROWS else "not a scalar field of PerAct3DConfig")
-            raise ValueError(f"--train-field {assignment!r}: {why}")
-        kind = type(getattr(default, key))
-        if kind is bool:
-            if value.lower() not in ("true", "false"):
-                raise ValueError(f"--train-field {assignment!r}: {key} is true or false")
-            typed = value.lower() == "true"
-        else:
-            try:
-                typed = kind(value)
-            except ValueError:
-                raise ValueError(f"--train-field {assignment!r}: {key} must be of type {kind.__name__}") from None
-        try:
-            dataclasses.replace(default, **{key: typed})  # the config's own checks (choices, ranges)
-        except ValueError as err:
-            raise ValueError(f"--train-field {assignment!r}: {err}") from None
-        fields[key] = typed
-    return fields
+    refused = {f.name: "not a scalar field of PerAct3DConfig" for f in dataclasses.fields(default)
+               if not isinstance(getattr(default, f.name), (bool, int, float, str))}
+    refused.update({k: "a decoding field: use --policy-field" for k in INFERENCE_FIELDS})
+    refused.update({k: "set by --rows and --steps" for k in SET_BY_ROWS})
+    allowed = [f.name for f in dataclasses.fields(default) if f.name not in refused]
+    return config_fields(default, assignments, "--train-field", allowed, refused)
 
 
 def recipe_demos(data: Path) -> int:

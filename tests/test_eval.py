@@ -238,21 +238,23 @@ def test_two_process_training_on_cpu(recorded_dataset, tmp_path):
     assert (out / "checkpoints" / "000003" / "pretrained_model" / "model.safetensors").is_file()
 
 
-def test_keyframe_errors_sets_decoding_fields_only_and_checks_their_values():
-    from benchmarks.keyframe_errors import with_inference_fields
+def test_decoding_fields_are_typed_and_checked_by_the_config():
+    from benchmarks.common import INFERENCE_FIELDS, config_fields
     from lerobot_peract3d.configuration_peract3d import PerAct3DConfig
+
+    def with_inference_fields(config, assignments):
+        return config_fields(config, assignments, "--policy-field", INFERENCE_FIELDS)
 
     config = PerAct3DConfig()
     assert with_inference_fields(config, ["translation_window_cm=0", "inference_shifts=1"]) == {
         "translation_window_cm": 0.0, "inference_shifts": 1}
-    assert config.translation_window_cm == 0.0 and config.inference_shifts == 1
     for bad, message in [("voxel_size=50", "KEY one of"), ("translation_window_cm", "KEY one of"),
                          ("translation_window_cm=99", "translation_window_cm must be in"),
                          ("inference_shifts=2", "inference_shifts must be one of"),
-                         ("inference_patches=two", "invalid literal")]:
-        with pytest.raises(SystemExit, match=message):
+                         ("inference_patches=two", "of type int")]:
+        with pytest.raises(ValueError, match=message):
             with_inference_fields(config, [bad])
-    assert config.translation_window_cm == 0.0 and config.inference_shifts == 1  # a refused value changes nothing
+    assert config == PerAct3DConfig()  # the fields are returned, the config is left as it was
 
 
 @pytest.mark.slow
